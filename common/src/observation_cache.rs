@@ -1,0 +1,206 @@
+//! Per-observation work that starts the moment a robot publishes, shared by whoever needs it.
+//!
+//! Samplers and verifier replicas subscribe to every robot's observations themselves instead
+//! of receiving them inside the coordinator's queries: the 100 KB to 1 MB of RGB-D crosses the
+//! network once, in parallel with everything else, and the expensive per-observation work (a
+//! replica's scene encoding) runs while the sampler is still sampling. When the coordinator's
+//! query arrives, the result is usually ready; if it is still being computed the query waits for
+//! it, and if the observation never arrived (a replica that joined late, a lost sample) it is
+//! fetched from the coordinator's store under [`keys::stored_observation`].
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use futures::future::{BoxFuture, FutureExt, Shared};
+use tokio::sync::Notify;
+use tokio_util::sync::CancellationToken;
+use zenoh::query::{ConsolidationMode, QueryTarget};
+
+use crate::keys;
+use crate::observation::Observation;
+use crate::protocol;
+use crate::validate::{InputError, Limits};
+
+/// Why the prepared value for an observation is unavailable.
+#[derive(Clone, Debug, thiserror::Error)]
+pub enum PrepareError {
+    #[error("observation {robot}/{step} was neither received nor available from the coordinator's store: {detail}")]
+    Unavailable { robot: String, step: u64, detail: String },
+    #[error("stored observation {robot}/{step} is invalid: {0}", robot = .1, step = .2)]
+    Invalid(InputError, String, u64),
+    #[error("preparing observation {robot}/{step} failed: {detail}")]
+    Failed { robot: String, step: u64, detail: String },
+}
+
+/// The work to do on each valid observation, e.g. a replica's scene encoding.
+pub type PrepareFn<T> =
+    Arc<dyn Fn(Arc<Observation>) -> BoxFuture<'static, Result<Arc<T>, String>> + Send + Sync>;
+
+type Pending<T> = Shared<BoxFuture<'static, Result<Arc<T>, PrepareError>>>;
+
+/// Bounded cache of prepared observations, keyed by robot and step.
+pub struct ObservationCache<T> {
+    /// Per robot, the most recent steps in arrival order; bounded by `keep` so a robot that
+    /// publishes faster than it is served cannot grow memory.
+    slots: Mutex<HashMap<String, VecDeque<(u64, Pending<T>)>>>,
+    /// Woken on every insertion, for queries that overtook the publication.
+    arrived: Notify,
+    keep: usize,
+    prepare: PrepareFn<T>,
+    limits: Limits,
+}
+
+/// How long to wait for an observation that has not arrived yet, and for a fetch.
+#[derive(Clone, Copy, Debug)]
+pub struct Patience {
+    /// Time to wait for the robot's own publication before fetching.
+    pub arrival_grace: Duration,
+    /// Time allowed for fetching from the coordinator's store.
+    pub fetch_timeout: Duration,
+}
+
+impl<T: Send + Sync + 'static> ObservationCache<T> {
+    pub fn new(keep: usize, limits: Limits, prepare: PrepareFn<T>) -> Arc<Self> {
+        Arc::new(ObservationCache {
+            slots: Mutex::new(HashMap::new()),
+            arrived: Notify::new(),
+            keep: keep.max(1),
+            prepare,
+            limits,
+        })
+    }
+
+    /// Starts preparing `obs` (already validated) and remembers the result.
+    pub fn offer(&self, obs: Observation) {
+        let (robot, step) = (obs.robot.clone(), obs.step);
+        let work = (self.prepare)(Arc::new(obs));
+        let handle = tokio::spawn(work);
+        let (r, s) = (robot.clone(), step);
+        let pending = async move {
+            match handle.await {
+                Ok(Ok(v)) => Ok(v),
+                Ok(Err(detail)) => Err(PrepareError::Failed { robot: r, step: s, detail }),
+                Err(join) => Err(PrepareError::Failed { robot: r, step: s, detail: join.to_string() }),
+            }
+        }
+        .boxed()
+        .shared();
+        {
+            let mut slots = self.slots.lock().expect("cache lock");
+            let q = slots.entry(robot).or_default();
+            q.retain(|(st, _)| *st != step);
+            q.push_back((step, pending));
+            while q.len() > self.keep {
+                // Evict the oldest step, not the oldest arrival: a late duplicate of an old
+                // step must not push out the newest.
+                let oldest = q.iter().enumerate().min_by_key(|(_, (st, _))| *st).map(|(i, _)| i);
+                if let Some(i) = oldest {
+                    q.remove(i);
+                }
+            }
+        }
+        self.arrived.notify_waiters();
+    }
+
+    fn lookup(&self, robot: &str, step: u64) -> Option<Pending<T>> {
+        let slots = self.slots.lock().expect("cache lock");
+        slots.get(robot)?.iter().find(|(s, _)| *s == step).map(|(_, p)| p.clone())
+    }
+
+    /// The prepared value for `robot`'s `step`: from the cache, after waiting up to
+    /// `patience.arrival_grace` for the publication, or fetched from the coordinator's store.
+    /// The flag says whether it was fetched.
+    pub async fn obtain(
+        &self,
+        session: &zenoh::Session,
+        robot: &str,
+        step: u64,
+        patience: Patience,
+    ) -> Result<(Arc<T>, bool), PrepareError> {
+        if let Some(p) = self.wait_for(robot, step, patience.arrival_grace).await {
+            return p.await.map(|v| (v, false));
+        }
+        let obs = self.fetch(session, robot, step, patience.fetch_timeout).await?;
+        self.offer(obs);
+        let p = self.lookup(robot, step).ok_or_else(|| PrepareError::Unavailable {
+            robot: robot.into(),
+            step,
+            detail: "evicted right after fetching; the robot is far ahead of this query".into(),
+        })?;
+        p.await.map(|v| (v, true))
+    }
+
+    async fn wait_for(&self, robot: &str, step: u64, grace: Duration) -> Option<Pending<T>> {
+        let deadline = tokio::time::Instant::now() + grace;
+        loop {
+            // Register interest before looking, so an insertion between the two is not missed.
+            let notified = self.arrived.notified();
+            tokio::pin!(notified);
+            notified.as_mut().enable();
+            if let Some(p) = self.lookup(robot, step) {
+                return Some(p);
+            }
+            if tokio::time::timeout_at(deadline, notified).await.is_err() {
+                return None;
+            }
+        }
+    }
+
+    async fn fetch(
+        &self,
+        session: &zenoh::Session,
+        robot: &str,
+        step: u64,
+        timeout: Duration,
+    ) -> Result<Observation, PrepareError> {
+        let unavailable = |detail: String| PrepareError::Unavailable { robot: robot.into(), step, detail };
+        let replies = session
+            .get(keys::stored_observation(robot, step))
+            .target(QueryTarget::BestMatching)
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .await
+            .map_err(|e| unavailable(e.to_string()))?;
+        let mut last_err = "no coordinator answered".to_string();
+        while let Ok(reply) = replies.recv_async().await {
+            match reply.result() {
+                Ok(sample) => {
+                    let bytes = sample.payload().to_bytes();
+                    return protocol::decode_observation(&bytes, robot, &self.limits)
+                        .map_err(|e| PrepareError::Invalid(e, robot.into(), step));
+                }
+                Err(e) => last_err = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
+            }
+        }
+        Err(unavailable(last_err))
+    }
+
+    /// Subscribes to every robot's observations, then offers each valid one from a background
+    /// task until `shutdown`; invalid ones go to `on_reject` with the robot id from the key.
+    /// The subscription is in place when this returns, so a process can announce itself
+    /// afterwards without missing the next publication.
+    pub async fn start_feed(
+        self: Arc<Self>,
+        session: &zenoh::Session,
+        on_reject: impl Fn(&str, &InputError) + Send + 'static,
+        shutdown: CancellationToken,
+    ) -> Result<tokio::task::JoinHandle<()>, zenoh::Error> {
+        let sub = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
+        Ok(tokio::spawn(async move {
+            loop {
+                let sample = tokio::select! {
+                    _ = shutdown.cancelled() => return,
+                    s = sub.recv_async() => match s { Ok(s) => s, Err(_) => return },
+                };
+                let key = sample.key_expr().as_str();
+                let Some(robot) = keys::robot_of(key) else { continue };
+                let bytes = sample.payload().to_bytes();
+                match protocol::decode_observation(&bytes, robot, &self.limits) {
+                    Ok(obs) => self.offer(obs),
+                    Err(e) => on_reject(robot, &e),
+                }
+            }
+        }))
+    }
+}

@@ -1,0 +1,272 @@
+//! Splitting a step's candidates across the live replicas and collecting their scores under
+//! the step deadline, re-dispatching a subset whose replica fails or runs out of its share.
+//!
+//! The transport is a trait so the policy here can be tested without a network.
+
+use std::collections::{HashMap, HashSet};
+use std::time::Duration;
+
+use futures::future::BoxFuture;
+use futures::stream::{FuturesUnordered, StreamExt};
+use tokio::time::Instant;
+use verispace_common::internal::{IndexedAction, ScoreReply, ScoreRequest};
+use verispace_common::Action;
+
+/// How one attempt at scoring a subset failed.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AttemptError {
+    /// No reply within the attempt's share of the deadline.
+    Timeout,
+    /// An error reply, an unreadable or inconsistent reply, or no reply at all (replica gone).
+    Failed(String),
+}
+
+/// Sends one score request to one replica.
+pub trait ScoreTransport: Send + Sync {
+    fn score(&self, replica: &str, request: ScoreRequest, timeout: Duration)
+        -> BoxFuture<'static, Result<ScoreReply, AttemptError>>;
+}
+
+/// The knobs of dispatching, from the coordinator's config.
+#[derive(Clone, Copy, Debug)]
+pub struct DispatchPolicy {
+    /// Candidates per subset; 0 splits evenly, one subset per live replica.
+    pub subset_size: usize,
+    /// Fraction of the time left that one attempt may use, leaving the rest for a
+    /// re-dispatch.
+    pub replica_share: f32,
+    /// No re-dispatch is started with less than this left before the deadline.
+    pub min_attempt: Duration,
+}
+
+/// One attempt, for metrics and logs.
+#[derive(Clone, Debug)]
+pub struct Attempt {
+    pub replica: String,
+    pub elapsed: Duration,
+    pub result: Result<(), AttemptError>,
+    pub redispatch: bool,
+}
+
+/// What verification produced, per candidate index.
+#[derive(Clone, Debug, Default)]
+pub struct Verified {
+    pub scores: Vec<Option<f32>>,
+    pub scored_by: Vec<Option<String>>,
+    pub reasoning: Vec<Option<String>>,
+    pub attempts: Vec<Attempt>,
+}
+
+impl Verified {
+    pub fn scored(&self) -> usize {
+        self.scores.iter().filter(|s| s.is_some()).count()
+    }
+}
+
+/// Contiguous index ranges of `k` candidates for `replicas` replicas: `subset_size` each, or
+/// as even as possible when it is 0.
+pub fn split(k: usize, replicas: usize, subset_size: usize) -> Vec<std::ops::Range<usize>> {
+    if k == 0 {
+        return Vec::new();
+    }
+    let size = if subset_size == 0 { k.div_ceil(replicas.max(1)) } else { subset_size };
+    (0..k).step_by(size).map(|start| start..(start + size).min(k)).collect()
+}
+
+/// Scores `candidates` on `replicas` (a snapshot of the live set), re-dispatching failed
+/// subsets to replicas from `live_now` until `deadline`. Subsets go to replicas round-robin
+/// starting at `rotation`, so consecutive steps spread the load.
+pub async fn verify(
+    transport: &dyn ScoreTransport,
+    replicas: &[String],
+    live_now: &(dyn Fn() -> Vec<String> + Send + Sync),
+    robot: &str,
+    step: u64,
+    candidates: &[Action],
+    deadline: Instant,
+    rotation: usize,
+    policy: DispatchPolicy,
+) -> Verified {
+    let k = candidates.len();
+    let mut out = Verified {
+        scores: vec![None; k],
+        scored_by: vec![None; k],
+        reasoning: vec![None; k],
+        attempts: Vec::new(),
+    };
+    if replicas.is_empty() || k == 0 {
+        return out;
+    }
+    let subsets = split(k, replicas.len(), policy.subset_size);
+    let mut in_flight: HashMap<String, usize> = HashMap::new();
+    let mut failed: HashSet<String> = HashSet::new();
+    let mut pending = FuturesUnordered::new();
+
+    let launch = |subset: usize, replica: String, redispatch: bool, pending: &mut FuturesUnordered<_>| {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let share = left.mul_f32(policy.replica_share.clamp(0.05, 1.0));
+        let timeout = share.max(policy.min_attempt).min(left);
+        let request = ScoreRequest {
+            robot: robot.to_string(),
+            step,
+            candidates: subsets[subset]
+                .clone()
+                .map(|i| IndexedAction { index: i as u32, action: candidates[i] })
+                .collect(),
+        };
+        let fut = transport.score(&replica, request, timeout);
+        let started = Instant::now();
+        pending.push(async move {
+            let r = match tokio::time::timeout(timeout, fut).await {
+                Ok(r) => r,
+                Err(_) => Err(AttemptError::Timeout),
+            };
+            (subset, replica, redispatch, started.elapsed(), r)
+        });
+    };
+
+    for s in 0..subsets.len() {
+        let replica = replicas[(s + rotation) % replicas.len()].clone();
+        *in_flight.entry(replica.clone()).or_default() += 1;
+        launch(s, replica, false, &mut pending);
+    }
+
+    loop {
+        let next = tokio::select! {
+            n = pending.next() => n,
+            _ = tokio::time::sleep_until(deadline) => None,
+        };
+        let Some((subset, replica, redispatch, elapsed, result)) = next else { break };
+        *in_flight.entry(replica.clone()).or_default() -= 1;
+        let range = subsets[subset].clone();
+        let result = result.and_then(|reply| {
+            if reply.scores.len() != range.len() {
+                return Err(AttemptError::Failed(format!(
+                    "{} scores for {} candidates",
+                    reply.scores.len(),
+                    range.len()
+                )));
+            }
+            if reply.scores.iter().any(|s| !s.is_finite()) {
+                return Err(AttemptError::Failed("non-finite score".into()));
+            }
+            if let Some(r) = &reply.reasoning {
+                if r.len() != range.len() {
+                    return Err(AttemptError::Failed("reasoning does not match the candidates".into()));
+                }
+            }
+            Ok(reply)
+        });
+        match result {
+            Ok(reply) => {
+                for (j, i) in range.enumerate() {
+                    out.scores[i] = Some(reply.scores[j]);
+                    out.scored_by[i] = Some(replica.clone());
+                    out.reasoning[i] = reply.reasoning.as_ref().map(|r| r[j].clone());
+                }
+                out.attempts.push(Attempt { replica, elapsed, result: Ok(()), redispatch });
+            }
+            Err(e) => {
+                tracing::warn!(%replica, error = ?e, subset, "scoring attempt failed");
+                out.attempts.push(Attempt { replica: replica.clone(), elapsed, result: Err(e), redispatch });
+                failed.insert(replica);
+                let left = deadline.saturating_duration_since(Instant::now());
+                if left < policy.min_attempt {
+                    continue;
+                }
+                // The least-loaded live replica that has not failed this step takes over.
+                let next = live_now()
+                    .into_iter()
+                    .filter(|r| !failed.contains(r))
+                    .min_by_key(|r| (in_flight.get(r).copied().unwrap_or(0), r.clone()));
+                if let Some(next) = next {
+                    *in_flight.entry(next.clone()).or_default() += 1;
+                    launch(subset, next, true, &mut pending);
+                }
+            }
+        }
+        if pending.is_empty() {
+            break;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use futures::FutureExt;
+    use std::sync::Mutex;
+
+    #[test]
+    fn split_is_balanced_or_fixed() {
+        assert_eq!(split(8, 3, 0), vec![0..3, 3..6, 6..8]);
+        assert_eq!(split(1, 3, 0), vec![0..1]);
+        assert_eq!(split(32, 8, 0).len(), 8);
+        assert_eq!(split(5, 1, 2), vec![0..2, 2..4, 4..5]);
+        assert!(split(0, 4, 0).is_empty());
+    }
+
+    /// Scores each candidate by its first component; replica "bad" always fails, replica
+    /// "slow" never answers.
+    struct Scripted {
+        calls: Mutex<Vec<String>>,
+    }
+    impl ScoreTransport for Scripted {
+        fn score(&self, replica: &str, req: ScoreRequest, _t: Duration) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
+            self.calls.lock().unwrap().push(replica.to_string());
+            let replica = replica.to_string();
+            async move {
+                match replica.as_str() {
+                    "bad" => Err(AttemptError::Failed("boom".into())),
+                    "slow" => futures::future::pending().await,
+                    _ => Ok(ScoreReply {
+                        replica,
+                        scores: req.candidates.iter().map(|c| c.action.0[0]).collect(),
+                        reasoning: None,
+                        scene_wait_ms: 0.0,
+                        score_ms: 0.0,
+                        fetched_observation: false,
+                    }),
+                }
+            }
+            .boxed()
+        }
+    }
+
+    fn cands(k: usize) -> Vec<Action> {
+        (0..k).map(|i| Action([i as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])).collect()
+    }
+
+    const POLICY: DispatchPolicy =
+        DispatchPolicy { subset_size: 0, replica_share: 0.5, min_attempt: Duration::from_millis(5) };
+
+    #[tokio::test]
+    async fn failed_and_hung_subsets_are_redispatched() {
+        let t = Scripted { calls: Mutex::new(vec![]) };
+        let replicas: Vec<String> = ["bad", "good", "slow"].iter().map(|s| s.to_string()).collect();
+        let live = {
+            let r = replicas.clone();
+            move || r.clone()
+        };
+        let deadline = Instant::now() + Duration::from_millis(400);
+        let v = verify(&t, &replicas, &live, "arm", 1, &cands(9), deadline, 0, POLICY).await;
+        assert_eq!(v.scored(), 9, "{v:?}");
+        assert!(v.scored_by.iter().all(|r| r.as_deref() == Some("good")));
+        assert_eq!(v.scores[4], Some(4.0));
+        let redispatched = v.attempts.iter().filter(|a| a.redispatch).count();
+        assert_eq!(redispatched, 2, "{:?}", v.attempts);
+        assert!(v.attempts.iter().any(|a| a.replica == "slow" && a.result == Err(AttemptError::Timeout)));
+    }
+
+    #[tokio::test]
+    async fn nothing_scored_when_every_replica_fails() {
+        let t = Scripted { calls: Mutex::new(vec![]) };
+        let replicas = vec!["bad".to_string()];
+        let live = || vec!["bad".to_string()];
+        let deadline = Instant::now() + Duration::from_millis(100);
+        let v = verify(&t, &replicas, &live, "arm", 1, &cands(4), deadline, 0, POLICY).await;
+        assert_eq!(v.scored(), 0);
+        assert_eq!(t.calls.lock().unwrap().len(), 1, "a failed replica is not retried in the same step");
+    }
+}

@@ -1,0 +1,559 @@
+//! The coordinator process: runs every robot's control steps.
+//!
+//! Per observation: ask a sampler for `k` candidates, split them across the live verifier
+//! replicas ([`dispatch`]), take the argmax of the scores, and publish the action and the
+//! decision record to the robot. It serves any number of robots at once, one step at a time
+//! per robot; an observation that a newer one replaces before its step starts is dropped,
+//! counted and reported, never queued. It also keeps the last few raw observations of each
+//! robot under `keys::stored_observation`, for replicas and samplers that missed a publication.
+
+pub mod dispatch;
+pub mod membership;
+pub mod metrics;
+
+use std::collections::{HashMap, VecDeque};
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use futures::future::{BoxFuture, FutureExt};
+use prometheus::Registry;
+use serde::{Deserialize, Serialize};
+use tokio::sync::Notify;
+use tokio::time::Instant;
+use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
+use zenoh::bytes::ZBytes;
+use zenoh::qos::CongestionControl;
+use zenoh::query::{ConsolidationMode, QueryTarget};
+
+use verispace_common::internal::{self, ErrorReply, SampleReply, SampleRequest, ScoreReply, ScoreRequest};
+use verispace_common::net::ZenohSettings;
+use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection, StageTimings, StepFlags, PROTOCOL_VERSION};
+use verispace_common::{keys, telemetry, validate, Action, Limits, Observation};
+
+use dispatch::{AttemptError, DispatchPolicy, ScoreTransport};
+use membership::LiveSet;
+use metrics::Metrics;
+
+/// What to send when no candidate could be scored in time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Fallback {
+    /// Zero motion, gripper kept at its observed opening.
+    Hold,
+    /// The sampler's first candidate, unverified (a hold when there is none).
+    FirstCandidate,
+}
+
+impl Fallback {
+    fn label(self) -> &'static str {
+        match self {
+            Fallback::Hold => "hold",
+            Fallback::FirstCandidate => "first-candidate",
+        }
+    }
+}
+
+/// The coordinator's configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// How to join the zenoh network.
+    pub zenoh: ZenohSettings,
+    /// Address of the `/metrics`, `/health` and `/ready` endpoints.
+    pub http_addr: SocketAddr,
+    /// Input limits; `k` must lie within `limits.min_k..=limits.max_k`.
+    pub limits: Limits,
+    /// Candidates sampled and scored per step.
+    pub k: u32,
+    /// Sampling temperature.
+    pub temperature: f32,
+    /// Time from an observation's arrival to its action's publication, in ms. Whatever is
+    /// not scored by then is left out; with nothing scored, the fallback is sent.
+    pub step_deadline_ms: u64,
+    /// Time allowed for the sampler, in ms (bounded by the step deadline).
+    pub sample_timeout_ms: u64,
+    /// Candidates per replica request; 0 splits them evenly across the live replicas.
+    pub subset_size: u32,
+    /// Fraction of the remaining deadline one replica request may use, so that a subset
+    /// whose replica fails or hangs can be re-dispatched to another in the time left.
+    pub replica_share: f32,
+    /// No re-dispatch is started with less than this left before the deadline, in ms.
+    pub min_attempt_ms: u64,
+    /// What to send when nothing was scored in time.
+    pub fallback: Fallback,
+    /// Raw observations kept per robot for replicas and samplers that missed them.
+    pub store_steps: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            zenoh: ZenohSettings::default(),
+            http_addr: "127.0.0.1:9100".parse().expect("literal address"),
+            limits: Limits::default(),
+            k: 8,
+            temperature: 1.0,
+            step_deadline_ms: 1000,
+            sample_timeout_ms: 700,
+            subset_size: 0,
+            replica_share: 0.5,
+            min_attempt_ms: 5,
+            fallback: Fallback::Hold,
+            store_steps: 8,
+        }
+    }
+}
+
+/// Why the coordinator could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum CoordinatorError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Net(#[from] verispace_common::net::NetError),
+    #[error("zenoh: {0}")]
+    Zenoh(#[from] zenoh::Error),
+    #[error("metrics endpoint: {0}")]
+    Http(#[from] std::io::Error),
+}
+
+impl Config {
+    fn check(&self) -> Result<(), CoordinatorError> {
+        let bad = |m: String| Err(CoordinatorError::Config(m));
+        validate::check_k(self.k, &self.limits).or_else(|e| bad(e.to_string()))?;
+        validate::check_temperature(self.temperature, &self.limits).or_else(|e| bad(e.to_string()))?;
+        if self.step_deadline_ms == 0 {
+            return bad("step_deadline_ms must be positive".into());
+        }
+        if !(self.replica_share > 0.0 && self.replica_share <= 1.0) {
+            return bad(format!("replica_share is {}, expected a fraction in (0, 1]", self.replica_share));
+        }
+        Ok(())
+    }
+}
+
+/// An observation waiting for its step.
+struct Arrival {
+    obs: Arc<Observation>,
+    arrived: Instant,
+}
+
+/// One robot's queue of length one.
+#[derive(Default)]
+struct Lane {
+    /// The newest observation not yet taken by the robot's worker. A newer arrival replaces
+    /// it (and reports it as superseded); nothing queues behind it.
+    latest: Mutex<Option<Arrival>>,
+    /// Wakes the worker; `notify_one` keeps a permit, so an arrival is never missed.
+    wake: Notify,
+    /// Set when an observation arrives while a step is in progress.
+    newer_arrived: AtomicBool,
+}
+
+struct Shared {
+    config: Config,
+    session: zenoh::Session,
+    metrics: Metrics,
+    replicas: LiveSet,
+    samplers: LiveSet,
+    /// Raw observation bytes per robot, newest last, for `keys::stored_observation` queries.
+    store: Mutex<HashMap<String, VecDeque<(u64, ZBytes)>>>,
+    /// Round-robin position over samplers.
+    next_sampler: AtomicUsize,
+}
+
+/// Runs the coordinator until `shutdown` is cancelled.
+pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), CoordinatorError> {
+    config.check()?;
+    let registry = Registry::new();
+    let metrics = Metrics::new(&registry);
+    let session = config.zenoh.open().await?;
+    let replicas =
+        LiveSet::track(&session, keys::ALL_REPLICAS_ALIVE, metrics.live_replicas.clone(), shutdown.clone()).await?;
+    let samplers =
+        LiveSet::track(&session, keys::ALL_SAMPLERS_ALIVE, metrics.live_samplers.clone(), shutdown.clone()).await?;
+    let ready = {
+        let (r, s) = (replicas.clone(), samplers.clone());
+        Arc::new(move || !r.is_empty() && !s.is_empty())
+    };
+    let (_addr, http) = telemetry::serve_http(config.http_addr, registry, ready, shutdown.clone().cancelled_owned()).await?;
+
+    let shared = Arc::new(Shared {
+        config,
+        session: session.clone(),
+        metrics,
+        replicas,
+        samplers,
+        store: Mutex::new(HashMap::new()),
+        next_sampler: AtomicUsize::new(0),
+    });
+    let store_queryable = session.declare_queryable(keys::ALL_STORED_OBSERVATIONS).await?;
+    let store_task = {
+        let shared = shared.clone();
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            loop {
+                let query = tokio::select! {
+                    _ = shutdown.cancelled() => return,
+                    q = store_queryable.recv_async() => match q { Ok(q) => q, Err(_) => return },
+                };
+                let found = keys::parse_stored_observation(query.key_expr().as_str()).and_then(|(robot, step)| {
+                    let store = shared.store.lock().expect("store lock");
+                    store.get(robot)?.iter().find(|(s, _)| *s == step).map(|(_, b)| b.clone())
+                });
+                let sent = match found {
+                    Some(bytes) => {
+                        shared.metrics.observations_served.inc();
+                        query.reply(query.key_expr().clone(), bytes).await
+                    }
+                    None => {
+                        let err = ErrorReply {
+                            kind: "not_found".into(),
+                            message: format!("{} is not in the coordinator's store", query.key_expr()),
+                        };
+                        query.reply_err(internal::encode(&err)).await
+                    }
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(error = %e, "could not answer a store query");
+                }
+            }
+        })
+    };
+
+    let observations = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
+    tracing::info!(k = shared.config.k, deadline_ms = shared.config.step_deadline_ms, "coordinator running");
+    let mut lanes: HashMap<String, Arc<Lane>> = HashMap::new();
+    loop {
+        let sample = tokio::select! {
+            _ = shutdown.cancelled() => break,
+            s = observations.recv_async() => match s { Ok(s) => s, Err(_) => break },
+        };
+        let arrived = Instant::now();
+        let Some(robot) = keys::robot_of(sample.key_expr().as_str()).map(str::to_string) else { continue };
+        let payload = sample.payload().clone();
+        let bytes = payload.to_bytes();
+        let obs = match validate::check_id("robot", &robot, &shared.config.limits)
+            .and_then(|()| protocol::decode_observation(&bytes, &robot, &shared.config.limits))
+        {
+            Ok(obs) => obs,
+            Err(e) => {
+                shared.metrics.rejected.with_label_values(&[e.reason()]).inc();
+                let step = protocol::peek_step(&bytes);
+                tracing::warn!(%robot, ?step, error = %e, "observation refused");
+                let rejection = protocol::encode(&Rejection::new(&robot, step, &e));
+                // A robot id that cannot form a key cannot be answered.
+                if validate::check_id("robot", &robot, &shared.config.limits).is_ok() {
+                    if let Err(e) = session.put(keys::rejected(&robot), rejection).await {
+                        tracing::warn!(error = %e, "could not publish a rejection");
+                    }
+                }
+                continue;
+            }
+        };
+        {
+            let mut store = shared.store.lock().expect("store lock");
+            let q = store.entry(robot.clone()).or_default();
+            q.push_back((obs.step, payload));
+            while q.len() > shared.config.store_steps.max(1) {
+                q.pop_front();
+            }
+        }
+        let lane = lanes.entry(robot.clone()).or_insert_with(|| {
+            let lane = Arc::new(Lane::default());
+            tokio::spawn(robot_worker(shared.clone(), robot.clone(), lane.clone(), shutdown.clone()));
+            lane
+        });
+        let replaced = lane.latest.lock().expect("lane lock").replace(Arrival { obs: Arc::new(obs), arrived });
+        lane.newer_arrived.store(true, Ordering::Relaxed);
+        lane.wake.notify_one();
+        if let Some(old) = replaced {
+            shared.metrics.superseded.inc();
+            tracing::info!(%robot, step = old.obs.step, "observation superseded before its step started");
+            let record = DecisionRecord {
+                v: PROTOCOL_VERSION,
+                robot: robot.clone(),
+                step: old.obs.step,
+                candidates: vec![],
+                scores: vec![],
+                scored_by: vec![],
+                reasoning: vec![],
+                chosen: None,
+                action: None,
+                timings: StageTimings::default(),
+                flags: StepFlags { superseded: true, ..Default::default() },
+                note: Some("a newer observation arrived before this one's step started".into()),
+            };
+            if let Err(e) = session.put(keys::decision(&robot), protocol::encode(&record)).await {
+                tracing::warn!(error = %e, "could not publish a decision record");
+            }
+        }
+    }
+    store_task.abort();
+    let _ = session.close().await;
+    let _ = http.await;
+    Ok(())
+}
+
+async fn robot_worker(shared: Arc<Shared>, robot: String, lane: Arc<Lane>, shutdown: CancellationToken) {
+    let publish = |key: String| {
+        let session = shared.session.clone();
+        async move { session.declare_publisher(key).congestion_control(CongestionControl::Block).express(true).await }
+    };
+    let (action_pub, decision_pub) = match (publish(keys::action(&robot)).await, publish(keys::decision(&robot)).await) {
+        (Ok(a), Ok(d)) => (a, d),
+        (Err(e), _) | (_, Err(e)) => {
+            tracing::error!(%robot, error = %e, "cannot declare the robot's publishers");
+            return;
+        }
+    };
+    loop {
+        let next = lane.latest.lock().expect("lane lock").take();
+        let Some(arrival) = next else {
+            tokio::select! {
+                _ = shutdown.cancelled() => return,
+                _ = lane.wake.notified() => continue,
+            }
+        };
+        lane.newer_arrived.store(false, Ordering::Relaxed);
+        let span = tracing::info_span!("step", robot = %robot, step = arrival.obs.step);
+        let (action, mut record) = run_step(&shared, &arrival).instrument(span.clone()).await;
+        record.flags.superseded = lane.newer_arrived.load(Ordering::Relaxed);
+        let t_pub = Instant::now();
+        let msg = ActionMsg {
+            v: PROTOCOL_VERSION,
+            robot: robot.clone(),
+            step: arrival.obs.step,
+            action: action.0,
+            verified: record.chosen.is_some() && !record.flags.fallback && !record.flags.skipped_verification,
+            flags: record.flags,
+        };
+        if let Err(e) = action_pub.put(protocol::encode(&msg)).await {
+            span.in_scope(|| tracing::error!(error = %e, "could not publish the action"));
+        }
+        let publish_time = t_pub.elapsed();
+        let total = arrival.arrived.elapsed();
+        record.timings.publish_ms = ms(publish_time);
+        record.timings.total_ms = ms(total);
+        shared.metrics.stage.with_label_values(&["publish"]).observe(publish_time.as_secs_f64());
+        shared.metrics.step.observe(total.as_secs_f64());
+        if let Err(e) = decision_pub.put(protocol::encode(&record)).await {
+            span.in_scope(|| tracing::warn!(error = %e, "could not publish the decision record"));
+        }
+    }
+}
+
+fn ms(d: Duration) -> f32 {
+    d.as_secs_f32() * 1e3
+}
+
+/// One step up to the choice of action; the caller publishes.
+async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord) {
+    let config = &shared.config;
+    let obs = &arrival.obs;
+    let deadline = arrival.arrived + Duration::from_millis(config.step_deadline_ms);
+    let mut record = DecisionRecord {
+        v: PROTOCOL_VERSION,
+        robot: obs.robot.clone(),
+        step: obs.step,
+        candidates: vec![],
+        scores: vec![],
+        scored_by: vec![],
+        reasoning: vec![],
+        chosen: None,
+        action: None,
+        timings: StageTimings::default(),
+        flags: StepFlags::default(),
+        note: None,
+    };
+
+    let t0 = Instant::now();
+    let sampled = sample(shared, obs, deadline).await;
+    let sample_time = t0.elapsed();
+    record.timings.sample_ms = ms(sample_time);
+    shared.metrics.stage.with_label_values(&["sample"]).observe(sample_time.as_secs_f64());
+    let (candidates, skip) = match sampled {
+        Ok(reply) => (reply.candidates, reply.skip_verification),
+        Err(message) => {
+            shared.metrics.sampler_errors.inc();
+            tracing::warn!(%message, "sampling failed");
+            record.note = Some(format!("sampling failed: {message}"));
+            (vec![], false)
+        }
+    };
+    let k = candidates.len();
+    record.candidates = candidates.iter().map(|a| a.0).collect();
+    record.scores = vec![None; k];
+    record.scored_by = vec![None; k];
+    record.reasoning = vec![None; k];
+
+    if skip && k > 0 {
+        shared.metrics.steps.with_label_values(&["skipped"]).inc();
+        record.flags.skipped_verification = true;
+        record.chosen = Some(0);
+        record.action = Some(candidates[0].0);
+        return (candidates[0], record);
+    }
+
+    let t1 = Instant::now();
+    if k > 0 {
+        let replicas = shared.replicas.snapshot();
+        if replicas.is_empty() {
+            record.note = Some("no live verifier replica".into());
+        }
+        let transport = ZenohTransport { session: shared.session.clone() };
+        let live = {
+            let set = shared.replicas.clone();
+            move || set.snapshot()
+        };
+        let policy = DispatchPolicy {
+            subset_size: config.subset_size as usize,
+            replica_share: config.replica_share,
+            min_attempt: Duration::from_millis(config.min_attempt_ms),
+        };
+        let rotation = obs.step as usize;
+        let v = dispatch::verify(&transport, &replicas, &live, &obs.robot, obs.step, &candidates, deadline, rotation, policy)
+            .await;
+        for a in &v.attempts {
+            let m = &shared.metrics;
+            match &a.result {
+                Ok(()) => m.replica_latency.with_label_values(&[&a.replica]).observe(a.elapsed.as_secs_f64()),
+                Err(AttemptError::Timeout) => m.replica_timeouts.with_label_values(&[&a.replica]).inc(),
+                Err(AttemptError::Failed(_)) => m.replica_errors.with_label_values(&[&a.replica]).inc(),
+            }
+            if a.redispatch {
+                m.redispatches.inc();
+            }
+        }
+        shared.metrics.candidates_scored.inc_by(v.scored() as u64);
+        record.scores = v.scores;
+        record.scored_by = v.scored_by;
+        record.reasoning = v.reasoning;
+    }
+    let verify_time = t1.elapsed();
+    record.timings.verify_ms = ms(verify_time);
+    shared.metrics.stage.with_label_values(&["verify"]).observe(verify_time.as_secs_f64());
+
+    let t2 = Instant::now();
+    let best = record
+        .scores
+        .iter()
+        .enumerate()
+        .filter_map(|(i, s)| s.map(|s| (i, s)))
+        .fold(None, |best: Option<(usize, f32)>, (i, s)| match best {
+            Some((_, b)) if b >= s => best,
+            _ => Some((i, s)),
+        });
+    let action = match best {
+        Some((i, _)) => {
+            let scored = record.scores.iter().filter(|s| s.is_some()).count();
+            if scored < k {
+                record.flags.degraded = true;
+                record.note.get_or_insert_with(|| format!("{scored} of {k} candidates scored before the deadline"));
+                shared.metrics.steps.with_label_values(&["degraded"]).inc();
+            } else {
+                shared.metrics.steps.with_label_values(&["verified"]).inc();
+            }
+            record.chosen = Some(i as u32);
+            candidates[i]
+        }
+        None => {
+            record.flags.fallback = true;
+            shared.metrics.fallbacks.with_label_values(&[config.fallback.label()]).inc();
+            shared.metrics.steps.with_label_values(&["fallback"]).inc();
+            record.note.get_or_insert_with(|| "no candidate was scored before the deadline".into());
+            match (config.fallback, candidates.first()) {
+                (Fallback::FirstCandidate, Some(first)) => {
+                    record.chosen = Some(0);
+                    *first
+                }
+                _ => Action::hold(obs.state.gripper),
+            }
+        }
+    };
+    record.action = Some(action.0);
+    let select_time = t2.elapsed();
+    record.timings.select_ms = ms(select_time);
+    shared.metrics.stage.with_label_values(&["select"]).observe(select_time.as_secs_f64());
+    (action, record)
+}
+
+/// Asks a live sampler (round-robin) for candidates.
+async fn sample(shared: &Shared, obs: &Observation, deadline: Instant) -> Result<SampleReply, String> {
+    let config = &shared.config;
+    let samplers = shared.samplers.snapshot();
+    if samplers.is_empty() {
+        return Err("no live sampler".into());
+    }
+    let sampler = &samplers[shared.next_sampler.fetch_add(1, Ordering::Relaxed) % samplers.len()];
+    let timeout = Duration::from_millis(config.sample_timeout_ms).min(deadline.saturating_duration_since(Instant::now()));
+    let request = SampleRequest { robot: obs.robot.clone(), step: obs.step, k: config.k, temperature: config.temperature };
+    let reply: SampleReply = query(&shared.session, keys::sampler(sampler), internal::encode(&request), timeout)
+        .await
+        .map_err(|e| format!("sampler {sampler}: {e:?}"))?;
+    if reply.candidates.len() > config.k as usize {
+        return Err(format!("sampler {sampler} returned {} candidates for k = {}", reply.candidates.len(), config.k));
+    }
+    if let Some(i) = reply.candidates.iter().position(|a| !a.is_finite()) {
+        return Err(format!("sampler {sampler} returned a non-finite candidate {i}"));
+    }
+    Ok(reply)
+}
+
+/// One get to one queryable, first reply only, decoded as `T`.
+async fn query<T: serde::de::DeserializeOwned>(
+    session: &zenoh::Session,
+    key: String,
+    payload: Vec<u8>,
+    timeout: Duration,
+) -> Result<T, AttemptError> {
+    let work = async {
+        let replies = session
+            .get(key)
+            .payload(payload)
+            .target(QueryTarget::BestMatching)
+            .consolidation(ConsolidationMode::None)
+            .timeout(timeout)
+            .await
+            .map_err(|e| AttemptError::Failed(e.to_string()))?;
+        let reply = replies.recv_async().await.map_err(|_| AttemptError::Failed("no reply (gone?)".into()))?;
+        match reply.result() {
+            Ok(sample) => internal::decode::<T>(&sample.payload().to_bytes())
+                .map_err(|e| AttemptError::Failed(format!("unreadable reply: {e}"))),
+            Err(err) => {
+                let bytes = err.payload().to_bytes();
+                match internal::decode::<ErrorReply>(&bytes) {
+                    Ok(e) => Err(AttemptError::Failed(format!("{}: {}", e.kind, e.message))),
+                    // zenoh's own error replies (a query timeout) are plain text.
+                    Err(_) => {
+                        let text = String::from_utf8_lossy(&bytes);
+                        if text.to_ascii_lowercase().contains("timeout") {
+                            Err(AttemptError::Timeout)
+                        } else {
+                            Err(AttemptError::Failed(text.into_owned()))
+                        }
+                    }
+                }
+            }
+        }
+    };
+    match tokio::time::timeout(timeout, work).await {
+        Ok(r) => r,
+        Err(_) => Err(AttemptError::Timeout),
+    }
+}
+
+struct ZenohTransport {
+    session: zenoh::Session,
+}
+
+impl ScoreTransport for ZenohTransport {
+    fn score(&self, replica: &str, request: ScoreRequest, timeout: Duration) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
+        let session = self.session.clone();
+        let key = keys::score(replica);
+        async move { query::<ScoreReply>(&session, key, internal::encode(&request), timeout).await }.boxed()
+    }
+}

@@ -1,0 +1,33 @@
+//! `verispace-coordinator`: runs the robots' control steps over zenoh.
+
+use clap::Parser;
+use tokio_util::sync::CancellationToken;
+use verispace_common::config::{self, ConfigArgs};
+use verispace_coordinator::Config;
+
+/// Coordinate sampling, verification and action selection for every robot.
+#[derive(Parser)]
+#[command(version)]
+struct Cli {
+    #[command(flatten)]
+    config: ConfigArgs,
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    verispace_common::telemetry::init_tracing();
+    let cli = Cli::parse();
+    let config: Config = config::load(&cli.config, "VERISPACE_COORDINATOR_")?;
+    if cli.config.print_config {
+        print!("{}", config::to_toml(&config));
+        return Ok(());
+    }
+    let shutdown = CancellationToken::new();
+    let trigger = shutdown.clone();
+    tokio::spawn(async move {
+        verispace_common::telemetry::shutdown_signal().await;
+        trigger.cancel();
+    });
+    verispace_coordinator::run(config, shutdown).await?;
+    Ok(())
+}

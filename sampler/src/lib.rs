@@ -1,0 +1,260 @@
+//! The sampler process: a zenoh queryable that proposes `k` candidate actions for an
+//! observation, with `k` and the temperature chosen per request.
+//!
+//! The policy is a [`Policy`]: an OpenVLA REST deployment ([`openvla`]), optionally wrapped in
+//! RoboMonkey-style Gaussian augmentation ([`augment`]). The sampler receives observations from
+//! the robots' own publications (see `verispace_common::observation_cache`); requests carry only
+//! the robot, the step, `k` and the temperature.
+
+pub mod augment;
+pub mod openvla;
+pub mod policy;
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use futures::FutureExt;
+use prometheus::{HistogramOpts, HistogramVec, IntCounterVec, Opts, Registry};
+use serde::{Deserialize, Serialize};
+use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
+use verispace_common::internal::{self, ErrorReply, SampleReply, SampleRequest};
+use verispace_common::net::ZenohSettings;
+use verispace_common::observation_cache::{ObservationCache, Patience};
+use verispace_common::{keys, telemetry, validate, Limits, Observation};
+
+pub use policy::{Policy, PolicyError, Proposal};
+
+/// Which backend serves the proposals.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "backend", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum PolicyConfig {
+    /// A running OpenVLA REST server.
+    Openvla(openvla::OpenVlaConfig),
+}
+
+impl Default for PolicyConfig {
+    fn default() -> Self {
+        PolicyConfig::Openvla(openvla::OpenVlaConfig::default())
+    }
+}
+
+/// The sampler's configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// This sampler's id, unique in the deployment; part of its key expressions.
+    pub id: String,
+    /// How to join the zenoh network.
+    pub zenoh: ZenohSettings,
+    /// Address of the `/metrics`, `/health` and `/ready` endpoints.
+    pub http_addr: SocketAddr,
+    /// Input limits (message size, `k`, temperature, ...).
+    pub limits: Limits,
+    /// The policy backend.
+    pub policy: PolicyConfig,
+    /// Gaussian augmentation on top of the backend; unset serves the backend's samples as is.
+    pub augmentation: Option<augment::AugmentConfig>,
+    /// Observations kept per robot for requests that arrive after newer ones.
+    pub cache_steps: usize,
+    /// How long a request waits for the robot's publication before fetching it, in ms.
+    pub arrival_grace_ms: u64,
+    /// Time allowed to fetch an observation from the coordinator's store, in ms.
+    pub fetch_timeout_ms: u64,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            id: "sampler-0".into(),
+            zenoh: ZenohSettings::default(),
+            http_addr: "127.0.0.1:9101".parse().expect("literal address"),
+            limits: Limits::default(),
+            policy: PolicyConfig::default(),
+            augmentation: None,
+            cache_steps: 4,
+            arrival_grace_ms: 50,
+            fetch_timeout_ms: 500,
+        }
+    }
+}
+
+/// Why the sampler could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum SamplerError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Net(#[from] verispace_common::net::NetError),
+    #[error("zenoh: {0}")]
+    Zenoh(#[from] zenoh::Error),
+    #[error("metrics endpoint: {0}")]
+    Http(#[from] std::io::Error),
+}
+
+/// Builds the policy the configuration describes.
+pub fn build_policy(config: &Config) -> Result<Arc<dyn Policy>, SamplerError> {
+    let backend = match &config.policy {
+        PolicyConfig::Openvla(c) => openvla::OpenVla::new(c.clone()).map_err(|e| SamplerError::Config(e.to_string()))?,
+    };
+    Ok(match &config.augmentation {
+        Some(a) => Arc::new(augment::Augmented::new(backend, a.clone()).map_err(|e| SamplerError::Config(e.to_string()))?),
+        None => Arc::new(backend),
+    })
+}
+
+struct Metrics {
+    requests: IntCounterVec,
+    duration: HistogramVec,
+    rejected: IntCounterVec,
+}
+
+impl Metrics {
+    fn new(registry: &Registry) -> Self {
+        let requests = IntCounterVec::new(
+            Opts::new("verispace_sampler_requests_total", "Sample requests by outcome (ok, rejected, unavailable, policy_error)."),
+            &["outcome"],
+        )
+        .expect("metric");
+        let duration = HistogramVec::new(
+            HistogramOpts::new("verispace_sampler_duration_seconds", "Time to answer a sample request, by stage (wait, policy).")
+                .buckets(telemetry::LATENCY_BUCKETS.to_vec()),
+            &["stage"],
+        )
+        .expect("metric");
+        let rejected = IntCounterVec::new(
+            Opts::new("verispace_rejected_inputs_total", "Inputs refused at this process's boundary, by reason."),
+            &["reason"],
+        )
+        .expect("metric");
+        registry.register(Box::new(requests.clone())).expect("register");
+        registry.register(Box::new(duration.clone())).expect("register");
+        registry.register(Box::new(rejected.clone())).expect("register");
+        Metrics { requests, duration, rejected }
+    }
+}
+
+/// Runs a sampler serving `policy` until `shutdown` is cancelled.
+pub async fn run(config: Config, policy: Arc<dyn Policy>, shutdown: CancellationToken) -> Result<(), SamplerError> {
+    validate::check_id("id", &config.id, &config.limits).map_err(|e| SamplerError::Config(e.to_string()))?;
+    let registry = Registry::new();
+    let metrics = Arc::new(Metrics::new(&registry));
+    let ready = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let probe = ready.clone();
+    let (_addr, http) = telemetry::serve_http(
+        config.http_addr,
+        registry,
+        Arc::new(move || probe.load(std::sync::atomic::Ordering::Relaxed)),
+        shutdown.clone().cancelled_owned(),
+    )
+    .await?;
+
+    let session = config.zenoh.open().await?;
+    let cache: Arc<ObservationCache<Observation>> = ObservationCache::new(
+        config.cache_steps,
+        config.limits.clone(),
+        Arc::new(|obs: Arc<Observation>| async move { Ok(obs) }.boxed()),
+    );
+    let feed = {
+        let m = metrics.clone();
+        cache.clone().start_feed(
+            &session,
+            move |robot, e| {
+                m.rejected.with_label_values(&[e.reason()]).inc();
+                tracing::warn!(robot, error = %e, "observation refused");
+            },
+            shutdown.clone(),
+        )
+        .await?
+    };
+    let queryable = session.declare_queryable(keys::sampler(&config.id)).complete(true).await?;
+    let _token = session.liveliness().declare_token(keys::sampler_alive(&config.id)).await?;
+    ready.store(true, std::sync::atomic::Ordering::Relaxed);
+    tracing::info!(id = %config.id, policy = policy.name(), "sampler ready");
+
+    let patience = Patience {
+        arrival_grace: Duration::from_millis(config.arrival_grace_ms),
+        fetch_timeout: Duration::from_millis(config.fetch_timeout_ms),
+    };
+    let config = Arc::new(config);
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.cancelled() => break,
+            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
+        };
+        let (policy, cache, session, metrics, config) =
+            (policy.clone(), cache.clone(), session.clone(), metrics.clone(), config.clone());
+        tokio::spawn(async move {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let result = answer(&bytes, &config, &*policy, &cache, &session, patience, &metrics).await;
+            let sent = match result {
+                Ok(reply) => query.reply(query.key_expr().clone(), internal::encode(&reply)).await,
+                Err(err) => {
+                    tracing::warn!(kind = %err.kind, message = %err.message, "sample request failed");
+                    query.reply_err(internal::encode(&err)).await
+                }
+            };
+            if let Err(e) = sent {
+                tracing::warn!(error = %e, "could not reply to a sample request");
+            }
+        });
+    }
+    drop(queryable);
+    feed.abort();
+    let _ = session.close().await;
+    let _ = http.await;
+    Ok(())
+}
+
+async fn answer(
+    bytes: &[u8],
+    config: &Config,
+    policy: &dyn Policy,
+    cache: &ObservationCache<Observation>,
+    session: &zenoh::Session,
+    patience: Patience,
+    metrics: &Metrics,
+) -> Result<SampleReply, ErrorReply> {
+    let reject = |e: validate::InputError| {
+        metrics.rejected.with_label_values(&[e.reason()]).inc();
+        metrics.requests.with_label_values(&["rejected"]).inc();
+        ErrorReply { kind: e.reason().into(), message: e.to_string() }
+    };
+    validate::check_message_size("sample request", bytes.len(), &config.limits).map_err(reject)?;
+    let req: SampleRequest = internal::decode(bytes)
+        .map_err(|e| reject(validate::InputError::Malformed { message: e.to_string() }))?;
+    validate::check_id("robot", &req.robot, &config.limits).map_err(reject)?;
+    validate::check_k(req.k, &config.limits).map_err(reject)?;
+    validate::check_temperature(req.temperature, &config.limits).map_err(reject)?;
+
+    let span = tracing::info_span!("sample", robot = %req.robot, step = req.step, k = req.k);
+    async move {
+        let t0 = Instant::now();
+        let (obs, _fetched) = cache.obtain(session, &req.robot, req.step, patience).await.map_err(|e| {
+            metrics.requests.with_label_values(&["unavailable"]).inc();
+            ErrorReply { kind: "unavailable".into(), message: e.to_string() }
+        })?;
+        let t1 = Instant::now();
+        metrics.duration.with_label_values(&["wait"]).observe((t1 - t0).as_secs_f64());
+        let proposal = policy.propose(&obs, req.k as usize, req.temperature).await.map_err(|e| {
+            metrics.requests.with_label_values(&["policy_error"]).inc();
+            ErrorReply { kind: "policy".into(), message: e.to_string() }
+        })?;
+        metrics.duration.with_label_values(&["policy"]).observe(t1.elapsed().as_secs_f64());
+        let mut candidates = proposal.candidates;
+        candidates.truncate(req.k as usize);
+        if let Some(i) = candidates.iter().position(|a| !a.is_finite()) {
+            metrics.requests.with_label_values(&["policy_error"]).inc();
+            return Err(ErrorReply { kind: "policy".into(), message: format!("candidate {i} is not finite") });
+        }
+        if candidates.is_empty() {
+            metrics.requests.with_label_values(&["policy_error"]).inc();
+            return Err(ErrorReply { kind: "policy".into(), message: "the policy proposed no candidate".into() });
+        }
+        metrics.requests.with_label_values(&["ok"]).inc();
+        Ok(SampleReply { candidates, skip_verification: proposal.skip_verification })
+    }
+    .instrument(span)
+    .await
+}

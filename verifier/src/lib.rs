@@ -1,0 +1,327 @@
+//! The verifier replica process: scores subsets of a step's candidates over zenoh.
+//!
+//! One replica per process, several per host if wanted, each with its own id. A replica
+//! declares the liveliness token `keys::replica_alive(id)` (how the coordinator discovers it)
+//! and the queryable `keys::score(id)`. It subscribes to every robot's observations and starts
+//! encoding the scene the moment one arrives, so a score request, which carries only the robot,
+//! the step and the candidates, leaves only candidate-dependent work on the critical path.
+//!
+//! The serving code is generic over a [`Scorer`] and knows nothing of layers.
+
+pub mod scorer;
+
+use std::net::SocketAddr;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use futures::FutureExt;
+use prometheus::{Histogram, HistogramOpts, IntCounter, IntCounterVec, Opts, Registry};
+use serde::{Deserialize, Serialize};
+use tokio::sync::Semaphore;
+use tokio_util::sync::CancellationToken;
+use tracing::Instrument;
+use verispace_common::internal::{self, ErrorReply, ScoreReply, ScoreRequest};
+use verispace_common::net::ZenohSettings;
+use verispace_common::observation_cache::{ObservationCache, Patience};
+use verispace_common::{keys, telemetry, validate, Action, InputError, Limits, Observation};
+
+pub use scorer::{Scored, Scorer, ScorerError};
+
+/// The replica's configuration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct Config {
+    /// This replica's id, unique in the deployment; part of its key expressions.
+    pub id: String,
+    /// How to join the zenoh network.
+    pub zenoh: ZenohSettings,
+    /// Address of the `/metrics`, `/health` and `/ready` endpoints.
+    pub http_addr: SocketAddr,
+    /// Input limits; `limits.max_k` also bounds the candidates of one request.
+    pub limits: Limits,
+    /// Observations (encoded scenes) kept per robot.
+    pub cache_steps: usize,
+    /// How long a request waits for the robot's publication before fetching it, in ms.
+    pub arrival_grace_ms: u64,
+    /// Time allowed to fetch an observation from the coordinator's store, in ms.
+    pub fetch_timeout_ms: u64,
+    /// Model computations (scene encodings and scorings) run at once. One suits a GPU or a
+    /// model that uses every core; raise it for light models on many cores.
+    pub max_concurrent_compute: usize,
+}
+
+impl Default for Config {
+    fn default() -> Self {
+        Config {
+            id: "verifier-0".into(),
+            zenoh: ZenohSettings::default(),
+            http_addr: "127.0.0.1:9102".parse().expect("literal address"),
+            limits: Limits::default(),
+            cache_steps: 4,
+            arrival_grace_ms: 50,
+            fetch_timeout_ms: 500,
+            max_concurrent_compute: 1,
+        }
+    }
+}
+
+/// Why the replica could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplicaError {
+    #[error("invalid configuration: {0}")]
+    Config(String),
+    #[error(transparent)]
+    Scorer(#[from] ScorerError),
+    #[error(transparent)]
+    Net(#[from] verispace_common::net::NetError),
+    #[error("zenoh: {0}")]
+    Zenoh(#[from] zenoh::Error),
+    #[error("metrics endpoint: {0}")]
+    Http(#[from] std::io::Error),
+}
+
+struct Metrics {
+    requests: IntCounterVec,
+    scene: Histogram,
+    score: Histogram,
+    scene_wait: Histogram,
+    candidates: IntCounter,
+    fetched: IntCounter,
+    rejected: IntCounterVec,
+}
+
+impl Metrics {
+    fn new(registry: &Registry) -> Self {
+        let hist = |name: &str, help: &str| {
+            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(telemetry::LATENCY_BUCKETS.to_vec()))
+                .expect("metric");
+            registry.register(Box::new(h.clone())).expect("register");
+            h
+        };
+        let counter = |name: &str, help: &str| {
+            let c = IntCounter::new(name, help).expect("metric");
+            registry.register(Box::new(c.clone())).expect("register");
+            c
+        };
+        let counter_vec = |name: &str, help: &str, label: &str| {
+            let c = IntCounterVec::new(Opts::new(name, help), &[label]).expect("metric");
+            registry.register(Box::new(c.clone())).expect("register");
+            c
+        };
+        Metrics {
+            requests: counter_vec(
+                "verispace_verifier_requests_total",
+                "Score requests by outcome (ok, rejected, unavailable, model_error).",
+                "outcome",
+            ),
+            scene: hist("verispace_verifier_scene_duration_seconds", "Time to encode one observation's scene."),
+            score: hist("verispace_verifier_score_duration_seconds", "Time to score one request's candidates."),
+            scene_wait: hist(
+                "verispace_verifier_scene_wait_seconds",
+                "Time a score request waited for its scene (zero when the scene was ready).",
+            ),
+            candidates: counter("verispace_verifier_candidates_scored_total", "Candidates scored by this replica."),
+            fetched: counter(
+                "verispace_verifier_observations_fetched_total",
+                "Observations fetched from the coordinator because their publication was missed.",
+            ),
+            rejected: counter_vec(
+                "verispace_rejected_inputs_total",
+                "Inputs refused at this process's boundary, by reason.",
+                "reason",
+            ),
+        }
+    }
+}
+
+/// Loads a scorer with `load` (on a blocking thread, while `/health` already answers), then
+/// serves it until `shutdown` is cancelled. `/ready` turns 200 once the scorer is loaded.
+pub async fn run<S, L>(config: Config, load: L, shutdown: CancellationToken) -> Result<(), ReplicaError>
+where
+    S: Scorer,
+    L: FnOnce() -> Result<S, ScorerError> + Send + 'static,
+{
+    validate::check_id("id", &config.id, &config.limits).map_err(|e| ReplicaError::Config(e.to_string()))?;
+    let registry = Registry::new();
+    let metrics = Arc::new(Metrics::new(&registry));
+    let ready = Arc::new(AtomicBool::new(false));
+    let probe = ready.clone();
+    let (_addr, http) = telemetry::serve_http(
+        config.http_addr,
+        registry,
+        Arc::new(move || probe.load(Ordering::Relaxed)),
+        shutdown.clone().cancelled_owned(),
+    )
+    .await?;
+
+    let t0 = Instant::now();
+    let scorer = tokio::select! {
+        _ = shutdown.cancelled() => return Ok(()),
+        s = tokio::task::spawn_blocking(load) => Arc::new(s.map_err(|e| ScorerError::Load(e.to_string()))??),
+    };
+    tracing::info!(id = %config.id, load_s = t0.elapsed().as_secs_f32(), "verifier loaded");
+
+    let session = config.zenoh.open().await?;
+    let compute = Arc::new(Semaphore::new(config.max_concurrent_compute.max(1)));
+    let prepare = {
+        let (scorer, compute, metrics) = (scorer.clone(), compute.clone(), metrics.clone());
+        Arc::new(move |obs: Arc<Observation>| {
+            let (scorer, compute, metrics) = (scorer.clone(), compute.clone(), metrics.clone());
+            async move {
+                let _permit = compute.acquire_owned().await.map_err(|e| e.to_string())?;
+                let t = Instant::now();
+                let scene = tokio::task::spawn_blocking(move || scorer.encode_scene(&obs))
+                    .await
+                    .map_err(|e| e.to_string())?
+                    .map_err(|e| e.to_string())?;
+                metrics.scene.observe(t.elapsed().as_secs_f64());
+                Ok(Arc::new(scene))
+            }
+            .boxed()
+        })
+    };
+    let cache: Arc<ObservationCache<S::Scene>> = ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
+    let feed = {
+        let m = metrics.clone();
+        cache.clone().start_feed(
+            &session,
+            move |robot, e| {
+                m.rejected.with_label_values(&[e.reason()]).inc();
+                tracing::warn!(robot, error = %e, "observation refused");
+            },
+            shutdown.clone(),
+        )
+        .await?
+    };
+    let queryable = session.declare_queryable(keys::score(&config.id)).complete(true).await?;
+    let _token = session.liveliness().declare_token(keys::replica_alive(&config.id)).await?;
+    ready.store(true, Ordering::Relaxed);
+    tracing::info!(id = %config.id, "replica ready");
+
+    let ctx = Arc::new(Ctx {
+        patience: Patience {
+            arrival_grace: Duration::from_millis(config.arrival_grace_ms),
+            fetch_timeout: Duration::from_millis(config.fetch_timeout_ms),
+        },
+        config,
+        scorer,
+        cache,
+        compute,
+        metrics,
+        session: session.clone(),
+    });
+    loop {
+        let query = tokio::select! {
+            _ = shutdown.cancelled() => break,
+            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
+        };
+        let ctx = ctx.clone();
+        tokio::spawn(async move {
+            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let sent = match ctx.answer(&bytes).await {
+                Ok(reply) => query.reply(query.key_expr().clone(), internal::encode(&reply)).await,
+                Err(err) => {
+                    tracing::warn!(kind = %err.kind, message = %err.message, "score request failed");
+                    query.reply_err(internal::encode(&err)).await
+                }
+            };
+            if let Err(e) = sent {
+                tracing::warn!(error = %e, "could not reply to a score request");
+            }
+        });
+    }
+    drop(queryable);
+    feed.abort();
+    let _ = session.close().await;
+    let _ = http.await;
+    Ok(())
+}
+
+struct Ctx<S: Scorer> {
+    config: Config,
+    patience: Patience,
+    scorer: Arc<S>,
+    cache: Arc<ObservationCache<S::Scene>>,
+    compute: Arc<Semaphore>,
+    metrics: Arc<Metrics>,
+    session: zenoh::Session,
+}
+
+impl<S: Scorer> Ctx<S> {
+    fn reject(&self, e: InputError) -> ErrorReply {
+        self.metrics.rejected.with_label_values(&[e.reason()]).inc();
+        self.metrics.requests.with_label_values(&["rejected"]).inc();
+        ErrorReply { kind: e.reason().into(), message: e.to_string() }
+    }
+
+    async fn answer(&self, bytes: &[u8]) -> Result<ScoreReply, ErrorReply> {
+        let limits = &self.config.limits;
+        validate::check_message_size("score request", bytes.len(), limits).map_err(|e| self.reject(e))?;
+        let req: ScoreRequest =
+            internal::decode(bytes).map_err(|e| self.reject(InputError::Malformed { message: e.to_string() }))?;
+        validate::check_id("robot", &req.robot, limits).map_err(|e| self.reject(e))?;
+        let n = req.candidates.len();
+        if n == 0 || n > limits.max_k as usize {
+            return Err(self.reject(InputError::OutOfRange {
+                field: "candidates".into(),
+                value: n.to_string(),
+                allowed: format!("[1, {}]", limits.max_k),
+            }));
+        }
+        if let Some(i) = req.candidates.iter().position(|c| !c.action.is_finite()) {
+            return Err(self.reject(InputError::NonFinite { field: format!("candidates[{i}].action"), index: i }));
+        }
+
+        let span = tracing::info_span!("score", robot = %req.robot, step = req.step, n);
+        async move {
+            let t0 = Instant::now();
+            let (scene, fetched) =
+                self.cache.obtain(&self.session, &req.robot, req.step, self.patience).await.map_err(|e| {
+                    self.metrics.requests.with_label_values(&["unavailable"]).inc();
+                    ErrorReply { kind: "unavailable".into(), message: e.to_string() }
+                })?;
+            if fetched {
+                self.metrics.fetched.inc();
+            }
+            let scene_wait = t0.elapsed();
+            self.metrics.scene_wait.observe(scene_wait.as_secs_f64());
+
+            let model_error = |message: String| {
+                self.metrics.requests.with_label_values(&["model_error"]).inc();
+                ErrorReply { kind: "model".into(), message }
+            };
+            let actions: Vec<Action> = req.candidates.iter().map(|c| c.action).collect();
+            let permit = self.compute.clone().acquire_owned().await.map_err(|e| model_error(e.to_string()))?;
+            let t1 = Instant::now();
+            let scorer = self.scorer.clone();
+            let scored = tokio::task::spawn_blocking(move || {
+                let _permit = permit;
+                scorer.score(&scene, &actions)
+            })
+            .await
+            .map_err(|e| model_error(e.to_string()))?
+            .map_err(|e| model_error(e.to_string()))?;
+            let score_time = t1.elapsed();
+            if scored.scores.len() != n {
+                return Err(model_error(format!("the model returned {} scores for {n} candidates", scored.scores.len())));
+            }
+            if let Some(i) = scored.scores.iter().position(|s| !s.is_finite()) {
+                return Err(model_error(format!("the model returned a non-finite score for candidate {i}")));
+            }
+            self.metrics.score.observe(score_time.as_secs_f64());
+            self.metrics.candidates.inc_by(n as u64);
+            self.metrics.requests.with_label_values(&["ok"]).inc();
+            Ok(ScoreReply {
+                replica: self.config.id.clone(),
+                scores: scored.scores,
+                reasoning: scored.reasoning,
+                scene_wait_ms: scene_wait.as_secs_f32() * 1e3,
+                score_ms: score_time.as_secs_f32() * 1e3,
+                fetched_observation: fetched,
+            })
+        }
+        .instrument(span)
+        .await
+    }
+}

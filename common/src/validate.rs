@@ -67,6 +67,19 @@ pub enum InputError {
 }
 
 impl InputError {
+    /// Every value [`InputError::reason`] can return, so counters can be exported at zero.
+    pub const REASONS: &'static [&'static str] = &[
+        "malformed",
+        "version",
+        "too_large",
+        "size_mismatch",
+        "non_finite",
+        "out_of_range",
+        "empty",
+        "invalid_id",
+        "key_mismatch",
+    ];
+
     /// A short, stable label for metrics and rejection messages.
     pub fn reason(&self) -> &'static str {
         match self {

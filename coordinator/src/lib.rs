@@ -156,7 +156,7 @@ struct Lane {
 struct Shared {
     config: Config,
     session: zenoh::Session,
-    metrics: Metrics,
+    metrics: Arc<Metrics>,
     replicas: LiveSet,
     samplers: LiveSet,
     /// Raw observation bytes per robot, newest last, for `keys::stored_observation` queries.
@@ -169,12 +169,18 @@ struct Shared {
 pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), CoordinatorError> {
     config.check()?;
     let registry = Registry::new();
-    let metrics = Metrics::new(&registry);
+    let metrics = Arc::new(Metrics::new(&registry, config.fallback.label()));
     let session = config.zenoh.open().await?;
+    let on_join = {
+        let m = metrics.clone();
+        move |id: &str| m.replica_joined(id)
+    };
     let replicas =
-        LiveSet::track(&session, keys::ALL_REPLICAS_ALIVE, metrics.live_replicas.clone(), shutdown.clone()).await?;
+        LiveSet::track(&session, keys::ALL_REPLICAS_ALIVE, metrics.live_replicas.clone(), on_join, shutdown.clone())
+            .await?;
     let samplers =
-        LiveSet::track(&session, keys::ALL_SAMPLERS_ALIVE, metrics.live_samplers.clone(), shutdown.clone()).await?;
+        LiveSet::track(&session, keys::ALL_SAMPLERS_ALIVE, metrics.live_samplers.clone(), |_| {}, shutdown.clone())
+            .await?;
     let ready = {
         let (r, s) = (replicas.clone(), samplers.clone());
         Arc::new(move || !r.is_empty() && !s.is_empty())

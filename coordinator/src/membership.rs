@@ -21,11 +21,12 @@ pub struct LiveSet {
 
 impl LiveSet {
     /// Subscribes to `pattern` (with history, so members that joined earlier are seen) and
-    /// keeps the set and `gauge` current until `shutdown`.
+    /// keeps the set and `gauge` current until `shutdown`. `on_join` runs for every new member.
     pub async fn track(
         session: &zenoh::Session,
         pattern: &'static str,
         gauge: IntGauge,
+        on_join: impl Fn(&str) + Send + 'static,
         shutdown: CancellationToken,
     ) -> Result<Self, zenoh::Error> {
         let ids = Arc::new(RwLock::new(BTreeSet::new()));
@@ -42,6 +43,7 @@ impl LiveSet {
                 match sample.kind() {
                     SampleKind::Put => {
                         if ids.insert(id.to_string()) {
+                            on_join(id);
                             tracing::info!(id, pattern, "joined");
                         }
                     }

@@ -28,7 +28,31 @@ pub struct Metrics {
 }
 
 impl Metrics {
-    pub fn new(registry: &Registry) -> Self {
+    /// Registers every metric and exports the labelled ones whose labels are known up front at
+    /// zero, so dashboards and alerts see them before the first event.
+    pub fn new(registry: &Registry, fallback_policy: &str) -> Self {
+        let m = Self::register(registry);
+        for stage in ["sample", "verify", "select", "publish"] {
+            m.stage.with_label_values(&[stage]);
+        }
+        for outcome in ["verified", "degraded", "fallback", "skipped"] {
+            m.steps.with_label_values(&[outcome]);
+        }
+        m.fallbacks.with_label_values(&[fallback_policy]);
+        for reason in verispace_common::InputError::REASONS {
+            m.rejected.with_label_values(&[reason]);
+        }
+        m
+    }
+
+    /// Exports a replica's labelled metrics at zero when it joins.
+    pub fn replica_joined(&self, replica: &str) {
+        self.replica_timeouts.with_label_values(&[replica]);
+        self.replica_errors.with_label_values(&[replica]);
+        self.replica_latency.with_label_values(&[replica]);
+    }
+
+    fn register(registry: &Registry) -> Self {
         fn reg<T: prometheus::core::Collector + Clone + 'static>(r: &Registry, m: T) -> T {
             r.register(Box::new(m.clone())).expect("metric names are unique");
             m

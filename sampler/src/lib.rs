@@ -131,6 +131,9 @@ impl Metrics {
         registry.register(Box::new(requests.clone())).expect("register");
         registry.register(Box::new(duration.clone())).expect("register");
         registry.register(Box::new(rejected.clone())).expect("register");
+        for reason in verispace_common::InputError::REASONS {
+            rejected.with_label_values(&[reason]);
+        }
         Metrics { requests, duration, rejected }
     }
 }

@@ -109,7 +109,7 @@ impl Metrics {
             registry.register(Box::new(c.clone())).expect("register");
             c
         };
-        Metrics {
+        let m = Metrics {
             requests: counter_vec(
                 "verispace_verifier_requests_total",
                 "Score requests by outcome (ok, rejected, unavailable, model_error).",
@@ -131,7 +131,14 @@ impl Metrics {
                 "Inputs refused at this process's boundary, by reason.",
                 "reason",
             ),
+        };
+        for reason in InputError::REASONS {
+            m.rejected.with_label_values(&[reason]);
         }
+        for outcome in ["ok", "rejected", "unavailable", "model_error"] {
+            m.requests.with_label_values(&[outcome]);
+        }
+        m
     }
 }
 

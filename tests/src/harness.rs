@@ -1,0 +1,390 @@
+//! Running real VeriSpace processes on loopback, with every wait bounded.
+
+use std::fs::File;
+use std::net::{SocketAddr, TcpListener};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use zenoh::handlers::FifoChannelHandler;
+use zenoh::pubsub::Subscriber;
+use zenoh::sample::Sample;
+use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection};
+use verispace_common::{keys, Camera, Depth, Intrinsics, Observation, RobotState};
+
+/// A loopback TCP port that was free a moment ago.
+pub fn free_port() -> u16 {
+    TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port").local_addr().expect("addr").port()
+}
+
+/// A free loopback address for a process's HTTP endpoints.
+pub fn free_http_addr() -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], free_port()))
+}
+
+/// A zenoh router inside the test process, on a free loopback port, with multicast scouting
+/// off. The test robot uses its session too.
+pub struct Router {
+    pub session: zenoh::Session,
+    pub endpoint: String,
+}
+
+impl Router {
+    pub async fn start() -> Router {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", r#""router""#).unwrap();
+        c.insert_json5("listen/endpoints", &serde_json::to_string(&[&endpoint]).unwrap()).unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        let session = tokio::time::timeout(Duration::from_secs(10), zenoh::open(c))
+            .await
+            .expect("router start timed out")
+            .expect("router start");
+        Router { session, endpoint }
+    }
+
+    /// The `--set` overrides that join a spawned process to this router as a loopback peer.
+    pub fn overrides(&self) -> Vec<String> {
+        vec![
+            "--set".into(),
+            r#"zenoh.mode="peer""#.into(),
+            "--set".into(),
+            format!(r#"zenoh.connect=["{}"]"#, self.endpoint),
+            "--set".into(),
+            r#"zenoh.listen=["tcp/127.0.0.1:0"]"#.into(),
+            "--set".into(),
+            "zenoh.multicast_scouting=false".into(),
+        ]
+    }
+}
+
+/// The path of a workspace binary, next to the running test's `deps/` directory.
+pub fn workspace_bin(name: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test executable");
+    let dir = exe.parent().and_then(Path::parent).expect("target profile directory");
+    let path = dir.join(name);
+    assert!(path.exists(), "{} is missing: build the workspace binaries first (cargo build --release --workspace)", path.display());
+    path
+}
+
+/// A spawned process; killed (SIGKILL) and reaped on drop, also when the test panics, and
+/// its log printed if the test is failing.
+pub struct Spawned {
+    pub name: String,
+    pub http: SocketAddr,
+    child: Option<Child>,
+    log: PathBuf,
+}
+
+impl Spawned {
+    /// Starts `bin` with `args`, logging to a file under the target directory.
+    pub fn start(name: &str, bin: &Path, args: &[String], http: SocketAddr) -> Spawned {
+        let dir = std::env::temp_dir().join("verispace-test-logs");
+        std::fs::create_dir_all(&dir).expect("log dir");
+        let log = dir.join(format!("{}-{}-{}.log", name, std::process::id(), http.port()));
+        let file = File::create(&log).expect("log file");
+        let child = Command::new(bin)
+            .args(args)
+            .env("RUST_LOG", std::env::var("VERISPACE_TEST_LOG").unwrap_or_else(|_| "info".into()))
+            .stdin(Stdio::null())
+            .stdout(file.try_clone().expect("log file"))
+            .stderr(file)
+            .spawn()
+            .unwrap_or_else(|e| panic!("spawning {}: {e}", bin.display()));
+        Spawned { name: name.into(), http, child: Some(child), log }
+    }
+
+    /// SIGKILL, as a crash would.
+    pub fn kill(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+
+    /// Sends SIGTERM and waits up to `timeout` for a clean exit; returns the exit code.
+    pub fn terminate(&mut self, timeout: Duration) -> Option<i32> {
+        let mut c = self.child.take()?;
+        unsafe {
+            libc::kill(c.id() as i32, libc::SIGTERM);
+        }
+        let end = Instant::now() + timeout;
+        while Instant::now() < end {
+            if let Ok(Some(status)) = c.try_wait() {
+                return status.code();
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = c.kill();
+        let _ = c.wait();
+        None
+    }
+
+    /// The process id while it runs.
+    pub fn pid(&self) -> Option<u32> {
+        self.child.as_ref().map(|c| c.id())
+    }
+
+    /// Whether the process is still running.
+    pub fn is_running(&mut self) -> bool {
+        matches!(self.child.as_mut().map(|c| c.try_wait()), Some(Ok(None)))
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+}
+
+impl Drop for Spawned {
+    fn drop(&mut self) {
+        self.kill();
+        if std::thread::panicking() {
+            let text = self.log_text();
+            let tail: Vec<&str> = text.lines().rev().take(40).collect();
+            eprintln!("---- last lines of {} ({}) ----", self.name, self.log.display());
+            for l in tail.iter().rev() {
+                eprintln!("{l}");
+            }
+        }
+    }
+}
+
+/// GETs `path` from a process's HTTP endpoints; `None` if it does not answer in time.
+pub async fn http_get(addr: SocketAddr, path: &str) -> Option<(u16, String)> {
+    let client = reqwest::Client::builder().timeout(Duration::from_secs(2)).build().ok()?;
+    let resp = client.get(format!("http://{addr}{path}")).send().await.ok()?;
+    let status = resp.status().as_u16();
+    Some((status, resp.text().await.ok()?))
+}
+
+/// Polls `/ready` until it answers 200 or `timeout` passes.
+pub async fn wait_ready(p: &mut Spawned, timeout: Duration) {
+    let end = Instant::now() + timeout;
+    while Instant::now() < end {
+        if let Some((200, _)) = http_get(p.http, "/ready").await {
+            return;
+        }
+        assert!(p.is_running(), "{} exited during start-up:\n{}", p.name, p.log_text());
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("{} not ready after {timeout:?}:\n{}", p.name, p.log_text());
+}
+
+/// The value of the sample `name{labels}` in Prometheus text, if present.
+pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
+    text.lines().filter(|l| !l.starts_with('#')).find_map(|line| {
+        let (series, value) = line.rsplit_once(' ')?;
+        let (n, rest) = match series.find('{') {
+            Some(i) => (&series[..i], &series[i..]),
+            None => (series, ""),
+        };
+        if n != name {
+            return None;
+        }
+        let all = labels.iter().all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
+        if all {
+            value.parse().ok()
+        } else {
+            None
+        }
+    })
+}
+
+/// Scrapes `/metrics`.
+pub async fn scrape(p: &Spawned) -> String {
+    http_get(p.http, "/metrics").await.map(|(_, body)| body).unwrap_or_default()
+}
+
+/// A synthetic RGB-D observation of a flat table 0.6 m in front of the camera.
+pub fn test_observation(robot: &str, step: u64, width: u32, height: u32) -> Observation {
+    let pixels = (width * height) as usize;
+    let rgb: Vec<u8> = (0..pixels * 3).map(|i| ((i * 7 + step as usize) % 251) as u8).collect();
+    let depth: Vec<f32> = (0..pixels).map(|i| 0.6 + 0.0001 * (i % 97) as f32).collect();
+    Observation {
+        v: protocol::PROTOCOL_VERSION,
+        robot: robot.into(),
+        step,
+        stamp_ns: 1_700_000_000_000_000_000 + step * 200_000_000,
+        instruction: "put carrot on plate".into(),
+        camera: Camera {
+            width,
+            height,
+            rgb,
+            depth: Depth::from_metres(&depth),
+            intrinsics: Intrinsics { fx: 200.0, fy: 200.0, cx: width as f32 / 2.0, cy: height as f32 / 2.0 },
+            extrinsics: [1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0],
+        },
+        wrist_camera: None,
+        state: RobotState { ee_position: [0.3, 0.0, 0.2], ee_orientation: [0.0, 0.0, 0.0, 1.0], gripper: 0.8 },
+    }
+}
+
+/// A robot client on a zenoh session, speaking only the robot-facing protocol.
+pub struct TestRobot {
+    pub id: String,
+    session: zenoh::Session,
+    actions: Subscriber<FifoChannelHandler<Sample>>,
+    decisions: Subscriber<FifoChannelHandler<Sample>>,
+    rejections: Subscriber<FifoChannelHandler<Sample>>,
+}
+
+impl TestRobot {
+    pub async fn new(session: &zenoh::Session, id: &str) -> TestRobot {
+        TestRobot {
+            id: id.into(),
+            session: session.clone(),
+            actions: session.declare_subscriber(keys::action(id)).await.unwrap(),
+            decisions: session.declare_subscriber(keys::decision(id)).await.unwrap(),
+            rejections: session.declare_subscriber(keys::rejected(id)).await.unwrap(),
+        }
+    }
+
+    pub async fn publish(&self, obs: &Observation) {
+        self.publish_raw(protocol::encode(obs)).await;
+    }
+
+    pub async fn publish_raw(&self, bytes: Vec<u8>) {
+        self.session.put(keys::observation(&self.id), bytes).await.unwrap();
+    }
+
+    async fn next<T: serde::de::DeserializeOwned>(sub: &Subscriber<FifoChannelHandler<Sample>>, timeout: Duration) -> Option<T> {
+        let sample = tokio::time::timeout(timeout, sub.recv_async()).await.ok()?.ok()?;
+        Some(protocol::decode(&sample.payload().to_bytes(), &Default::default()).expect("fabric messages decode"))
+    }
+
+    pub async fn next_action(&self, timeout: Duration) -> Option<ActionMsg> {
+        Self::next(&self.actions, timeout).await
+    }
+
+    pub async fn next_decision(&self, timeout: Duration) -> Option<DecisionRecord> {
+        Self::next(&self.decisions, timeout).await
+    }
+
+    pub async fn next_rejection(&self, timeout: Duration) -> Option<Rejection> {
+        Self::next(&self.rejections, timeout).await
+    }
+
+    /// Publishes `obs` and returns its action and decision record, skipping messages about
+    /// other steps.
+    pub async fn step(&self, obs: &Observation, timeout: Duration) -> Result<(ActionMsg, DecisionRecord), String> {
+        let end = tokio::time::Instant::now() + timeout;
+        self.publish(obs).await;
+        let action = loop {
+            let left = end.saturating_duration_since(tokio::time::Instant::now());
+            match self.next_action(left).await {
+                Some(a) if a.step == obs.step => break a,
+                Some(_) => continue,
+                None => return Err(format!("no action for step {} within {timeout:?}", obs.step)),
+            }
+        };
+        let record = loop {
+            let left = end.saturating_duration_since(tokio::time::Instant::now());
+            match self.next_decision(left).await {
+                Some(d) if d.step == obs.step && d.action.is_some() => break d,
+                Some(_) => continue,
+                None => return Err(format!("no decision record for step {} within {timeout:?}", obs.step)),
+            }
+        };
+        Ok((action, record))
+    }
+
+    /// Steps until one answers, for the first step after start-up when subscriptions may still
+    /// be propagating; gives up after `timeout`.
+    pub async fn first_step(&self, first: u64, timeout: Duration) -> u64 {
+        let end = Instant::now() + timeout;
+        let mut step = first;
+        while Instant::now() < end {
+            let obs = test_observation(&self.id, step, 64, 48);
+            if self.step(&obs, Duration::from_millis(1500)).await.is_ok() {
+                return step + 1;
+            }
+            step += 1;
+        }
+        panic!("the fabric answered no step within {timeout:?}");
+    }
+}
+
+/// The processes of one fabric, started against one router.
+pub struct Fabric {
+    pub router: Router,
+    pub coordinator: Option<Spawned>,
+    pub samplers: Vec<Spawned>,
+    pub replicas: Vec<Spawned>,
+}
+
+/// Start-up wait for any process.
+pub const START_TIMEOUT: Duration = Duration::from_secs(30);
+
+impl Fabric {
+    pub async fn new() -> Fabric {
+        Fabric { router: Router::start().await, coordinator: None, samplers: vec![], replicas: vec![] }
+    }
+
+    fn args(&self, http: SocketAddr, extra: &[String]) -> Vec<String> {
+        let mut args = self.router.overrides();
+        args.push("--set".into());
+        args.push(format!(r#"http_addr="{http}""#));
+        args.extend_from_slice(extra);
+        args
+    }
+
+    /// Starts the real coordinator with `--set` overrides such as `k=8`.
+    pub async fn start_coordinator(&mut self, sets: &[&str]) {
+        let http = free_http_addr();
+        let mut extra = vec![];
+        for s in sets {
+            extra.push("--set".to_string());
+            extra.push(s.to_string());
+        }
+        let args = self.args(http, &extra);
+        self.coordinator = Some(Spawned::start("coordinator", &workspace_bin("verispace-coordinator"), &args, http));
+    }
+
+    /// Starts the sampler test double (the real sampler serving [`crate::doubles::ScriptedPolicy`]).
+    pub async fn start_test_sampler(&mut self, id: &str, cost_ms: f64) {
+        let http = free_http_addr();
+        let mut args = self.args(http, &["--set".into(), format!(r#"id="{id}""#)]);
+        args.extend(["--cost-ms".to_string(), cost_ms.to_string()]);
+        let mut p = Spawned::start(id, &workspace_bin("test-sampler"), &args, http);
+        wait_ready(&mut p, START_TIMEOUT).await;
+        self.samplers.push(p);
+    }
+
+    /// Starts a replica serving [`crate::doubles::ReferenceScorer`].
+    pub async fn start_test_replica(&mut self, id: &str, scene_ms: f64, per_candidate_ms: f64) {
+        let http = free_http_addr();
+        let mut args = self.args(http, &["--set".into(), format!(r#"id="{id}""#)]);
+        args.extend([
+            "--scene-ms".to_string(),
+            scene_ms.to_string(),
+            "--per-candidate-ms".to_string(),
+            per_candidate_ms.to_string(),
+        ]);
+        let mut p = Spawned::start(id, &workspace_bin("test-verifier"), &args, http);
+        wait_ready(&mut p, START_TIMEOUT).await;
+        self.replicas.push(p);
+    }
+
+    /// Waits until the coordinator is ready (a sampler and a replica are live).
+    pub async fn wait_coordinator(&mut self) {
+        wait_ready(self.coordinator.as_mut().expect("coordinator started"), START_TIMEOUT).await;
+    }
+
+    pub fn coordinator(&self) -> &Spawned {
+        self.coordinator.as_ref().expect("coordinator started")
+    }
+
+    /// Polls the coordinator's metrics until `name` reaches `value` or `timeout` passes.
+    pub async fn wait_metric(&self, name: &str, labels: &[(&str, &str)], value: f64, timeout: Duration) -> f64 {
+        let end = Instant::now() + timeout;
+        let mut last = f64::NAN;
+        while Instant::now() < end {
+            last = metric(&scrape(self.coordinator()).await, name, labels).unwrap_or(f64::NAN);
+            if last == value {
+                return last;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        panic!("{name}{labels:?} is {last}, expected {value} within {timeout:?}");
+    }
+}

@@ -185,6 +185,8 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         let (r, s) = (replicas.clone(), samplers.clone());
         Arc::new(move || !r.is_empty() && !s.is_empty())
     };
+    // Subscribe before announcing readiness, so a robot that waits for `/ready` is heard.
+    let observations = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
     let (_addr, http) = telemetry::serve_http(config.http_addr, registry, ready, shutdown.clone().cancelled_owned()).await?;
 
     let shared = Arc::new(Shared {
@@ -230,7 +232,6 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         })
     };
 
-    let observations = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
     tracing::info!(k = shared.config.k, deadline_ms = shared.config.step_deadline_ms, "coordinator running");
     let mut lanes: HashMap<String, Arc<Lane>> = HashMap::new();
     loop {

@@ -1,1 +1,186 @@
-fn main() {}
+//! `verispace`: the umbrella command.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use clap::{Parser, Subcommand};
+use tokio_util::sync::CancellationToken;
+use verispace_cli::bench::{self, instruments};
+use verispace_common::config::{self, ConfigArgs};
+
+#[derive(Parser)]
+#[command(
+    version,
+    about = "VeriSpace: test-time 3D-aware verification of robot policy actions"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a zenoh router from a zenohd JSON5 configuration (for machines without zenohd).
+    Router {
+        /// A zenohd JSON5 configuration file, e.g. deploy/zenohd.json5.
+        #[arg(long, short = 'c')]
+        config: Option<PathBuf>,
+        /// Listen endpoints overriding the file's, e.g. tcp/0.0.0.0:7447.
+        #[arg(long)]
+        listen: Vec<String>,
+    },
+    /// Benchmarks that run the real processes.
+    Bench {
+        #[command(subcommand)]
+        which: BenchCommand,
+    },
+    /// A fixed-cost instrument process for the benchmarks (not for deployments).
+    #[command(hide = true)]
+    BenchInstrument {
+        #[command(subcommand)]
+        which: InstrumentCommand,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// The fabric's overhead and parallel efficiency with fixed-cost instruments.
+    Fabric {
+        /// Print one JSON object per configuration.
+        #[arg(long)]
+        json: bool,
+        /// Measured steps per configuration.
+        #[arg(long, default_value_t = 200)]
+        steps: usize,
+        /// Candidate counts, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32")]
+        k: Vec<u32>,
+        /// Replica counts, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
+        replicas: Vec<usize>,
+    },
+}
+
+#[derive(Subcommand)]
+enum InstrumentCommand {
+    /// The real sampler around a fixed-cost policy.
+    Sampler {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        cost_ms: f64,
+    },
+    /// A real replica around a fixed-cost scorer.
+    Scorer {
+        #[command(flatten)]
+        config: ConfigArgs,
+        #[arg(long)]
+        scene_ms: f64,
+        #[arg(long)]
+        per_candidate_ms: f64,
+    },
+    /// A queryable answering every query with one byte, for the zenoh round-trip floor.
+    Echo {
+        #[command(flatten)]
+        config: ConfigArgs,
+    },
+}
+
+fn shutdown_on_signal() -> CancellationToken {
+    let token = CancellationToken::new();
+    let trigger = token.clone();
+    tokio::spawn(async move {
+        verispace_common::telemetry::shutdown_signal().await;
+        trigger.cancel();
+    });
+    token
+}
+
+#[tokio::main]
+async fn main() -> anyhow::Result<()> {
+    verispace_common::telemetry::init_tracing();
+    match Cli::parse().command {
+        Command::Router { config, listen } => {
+            verispace_cli::router::run(config.as_deref(), &listen, shutdown_on_signal()).await
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Fabric {
+                    json,
+                    steps,
+                    k,
+                    replicas,
+                },
+        } => {
+            let options = bench::fabric::Options {
+                ks: k,
+                replicas,
+                steps,
+            };
+            if !json {
+                println!(
+                    "{:>4} {:>8} {:>6} {:>8} {:>8} {:>8} {:>9} {:>9} {:>10} {:>9}",
+                    "k",
+                    "replicas",
+                    "steps",
+                    "p50_ms",
+                    "p99_ms",
+                    "ideal_ms",
+                    "p50_over",
+                    "p99_over",
+                    "efficiency",
+                    "floor_p50"
+                );
+            }
+            bench::fabric::run(&options, |r| {
+                if json {
+                    println!("{}", serde_json::to_string(r).expect("row serialises"));
+                } else {
+                    println!(
+                        "{:>4} {:>8} {:>6} {:>8.2} {:>8.2} {:>8.2} {:>9.3} {:>9.3} {:>10.3} {:>9.3}",
+                        r.k, r.replicas, r.steps, r.p50_ms, r.p99_ms, r.ideal_ms, r.p50_overhead_ms, r.p99_overhead_ms, r.parallel_efficiency, r.floor_p50_ms
+                    );
+                }
+            })
+            .await?;
+            Ok(())
+        }
+        Command::BenchInstrument { which } => run_instrument(which).await,
+    }
+}
+
+async fn run_instrument(which: InstrumentCommand) -> anyhow::Result<()> {
+    let ms = |v: f64| Duration::from_secs_f64(v / 1e3);
+    match which {
+        InstrumentCommand::Sampler { config, cost_ms } => {
+            let config: verispace_sampler::Config = config::load(&config, "VERISPACE_SAMPLER_")?;
+            let policy = Arc::new(instruments::FixedCostPolicy { cost: ms(cost_ms) });
+            verispace_sampler::run(config, policy, shutdown_on_signal()).await?;
+        }
+        InstrumentCommand::Scorer {
+            config,
+            scene_ms,
+            per_candidate_ms,
+        } => {
+            let config: verispace_verifier::Config = config::load(&config, "VERISPACE_VERIFIER_")?;
+            let scorer = instruments::FixedCostScorer {
+                scene_cost: ms(scene_ms),
+                per_candidate: ms(per_candidate_ms),
+            };
+            verispace_verifier::run(config, move || Ok(scorer), shutdown_on_signal()).await?;
+        }
+        InstrumentCommand::Echo { config } => {
+            // The echo reuses the sampler's configuration shape for its zenoh and HTTP settings.
+            let config: verispace_sampler::Config = config::load(&config, "VERISPACE_SAMPLER_")?;
+            instruments::run_echo(
+                &config.zenoh,
+                config.http_addr,
+                bench::fabric::ECHO_KEY,
+                shutdown_on_signal(),
+            )
+            .await?;
+        }
+    }
+    Ok(())
+}

@@ -34,7 +34,11 @@ impl Action {
 
     /// The largest per-dimension absolute difference to `other`.
     pub fn max_abs_diff(&self, other: &Action) -> f32 {
-        self.0.iter().zip(other.0.iter()).map(|(a, b)| (a - b).abs()).fold(0.0, f32::max)
+        self.0
+            .iter()
+            .zip(other.0.iter())
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
     }
 }
 

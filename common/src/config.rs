@@ -51,8 +51,12 @@ where
     }
     fig = fig.merge(Env::prefixed(env_prefix).split("__"));
     for o in &args.overrides {
-        let (key, value) = o.split_once('=').ok_or_else(|| ConfigError::Override(o.clone()))?;
-        let value: figment::value::Value = value.parse().expect("parsing a figment value is infallible");
+        let (key, value) = o
+            .split_once('=')
+            .ok_or_else(|| ConfigError::Override(o.clone()))?;
+        let value: figment::value::Value = value
+            .parse()
+            .expect("parsing a figment value is infallible");
         fig = fig.merge((key.trim().to_string(), value));
     }
     fig.extract().map_err(|e| ConfigError::Invalid(Box::new(e)))
@@ -76,7 +80,10 @@ mod tests {
     }
     impl Default for Inner {
         fn default() -> Self {
-            Inner { mode: "peer".into(), connect: vec![] }
+            Inner {
+                mode: "peer".into(),
+                connect: vec![],
+            }
         }
     }
     #[derive(Debug, Default, Serialize, Deserialize, PartialEq)]
@@ -92,10 +99,17 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("verispace-config-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("demo.toml");
-        std::fs::write(&file, "deadline_ms = 300\nname = \"from-file\"\n[inner]\nmode = \"client\"\n").unwrap();
+        std::fs::write(
+            &file,
+            "deadline_ms = 300\nname = \"from-file\"\n[inner]\nmode = \"client\"\n",
+        )
+        .unwrap();
         let args = ConfigArgs {
             config: Some(file.clone()),
-            overrides: vec!["name=cli".into(), "inner.connect=[\"tcp/127.0.0.1:7447\"]".into()],
+            overrides: vec![
+                "name=cli".into(),
+                "inner.connect=[\"tcp/127.0.0.1:7447\"]".into(),
+            ],
             print_config: false,
         };
         let c: Demo = load(&args, "VERISPACE_CONFIG_TEST_UNSET_").unwrap();
@@ -104,10 +118,22 @@ mod tests {
         assert_eq!(c.inner.mode, "client");
         assert_eq!(c.inner.connect, vec!["tcp/127.0.0.1:7447".to_string()]);
 
-        let bad = ConfigArgs { config: None, overrides: vec!["nope=1".into()], print_config: false };
-        let err = load::<Demo>(&bad, "VERISPACE_CONFIG_TEST_UNSET_").unwrap_err().to_string();
+        let bad = ConfigArgs {
+            config: None,
+            overrides: vec!["nope=1".into()],
+            print_config: false,
+        };
+        let err = load::<Demo>(&bad, "VERISPACE_CONFIG_TEST_UNSET_")
+            .unwrap_err()
+            .to_string();
         assert!(err.contains("nope"), "{err}");
-        let missing = ConfigArgs { config: Some(dir.join("absent.toml")), ..Default::default() };
-        assert!(matches!(load::<Demo>(&missing, "X_"), Err(ConfigError::MissingFile { .. })));
+        let missing = ConfigArgs {
+            config: Some(dir.join("absent.toml")),
+            ..Default::default()
+        };
+        assert!(matches!(
+            load::<Demo>(&missing, "X_"),
+            Err(ConfigError::MissingFile { .. })
+        ));
     }
 }

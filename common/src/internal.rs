@@ -92,7 +92,10 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, DecodeError> {
     }
     let got = u16::from_le_bytes([bytes[0], bytes[1]]);
     if got != INTERNAL_VERSION {
-        return Err(DecodeError::Version { got, supported: INTERNAL_VERSION });
+        return Err(DecodeError::Version {
+            got,
+            supported: INTERNAL_VERSION,
+        });
     }
     Ok(bincode::deserialize(&bytes[2..])?)
 }

@@ -99,7 +99,10 @@ mod tests {
         assert_eq!(robot_of("verispace/sampler/x/sample"), None);
         assert_eq!(id_of_alive(&replica_alive("r3")), Some("r3"));
         assert_eq!(id_of_alive(&sampler_alive("s")), Some("s"));
-        assert_eq!(parse_stored_observation(&stored_observation("arm", 42)), Some(("arm", 42)));
+        assert_eq!(
+            parse_stored_observation(&stored_observation("arm", 42)),
+            Some(("arm", 42))
+        );
         assert_eq!(parse_stored_observation("verispace/store/arm/x"), None);
     }
 }

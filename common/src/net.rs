@@ -37,21 +37,32 @@ impl ZenohSettings {
     /// The zenoh `Config` these settings describe.
     pub fn to_config(&self) -> Result<zenoh::Config, NetError> {
         let mut c = match &self.config_file {
-            Some(path) => zenoh::Config::from_file(path)
-                .map_err(|e| NetError::ConfigFile { path: path.clone(), message: e.to_string() })?,
+            Some(path) => zenoh::Config::from_file(path).map_err(|e| NetError::ConfigFile {
+                path: path.clone(),
+                message: e.to_string(),
+            })?,
             None => zenoh::Config::default(),
         };
         let mut set = |key: &'static str, json: String| {
-            c.insert_json5(key, &json).map_err(|e| NetError::Setting { key, message: e.to_string() })
+            c.insert_json5(key, &json).map_err(|e| NetError::Setting {
+                key,
+                message: e.to_string(),
+            })
         };
         if let Some(mode) = &self.mode {
             set("mode", serde_json::to_string(mode).expect("string"))?;
         }
         if !self.connect.is_empty() {
-            set("connect/endpoints", serde_json::to_string(&self.connect).expect("strings"))?;
+            set(
+                "connect/endpoints",
+                serde_json::to_string(&self.connect).expect("strings"),
+            )?;
         }
         if !self.listen.is_empty() {
-            set("listen/endpoints", serde_json::to_string(&self.listen).expect("strings"))?;
+            set(
+                "listen/endpoints",
+                serde_json::to_string(&self.listen).expect("strings"),
+            )?;
         }
         if let Some(on) = self.multicast_scouting {
             set("scouting/multicast/enabled", on.to_string())?;
@@ -62,6 +73,8 @@ impl ZenohSettings {
     /// Opens a session.
     pub async fn open(&self) -> Result<zenoh::Session, NetError> {
         let config = self.to_config()?;
-        zenoh::open(config).await.map_err(|e| NetError::Open(e.to_string()))
+        zenoh::open(config)
+            .await
+            .map_err(|e| NetError::Open(e.to_string()))
     }
 }

@@ -50,7 +50,9 @@ impl TryFrom<String> for DepthEncoding {
         match s.as_str() {
             "f32" => Ok(DepthEncoding::F32),
             "u16" => Ok(DepthEncoding::U16),
-            other => Err(format!("depth encoding must be \"f32\" or \"u16\", got {other:?}")),
+            other => Err(format!(
+                "depth encoding must be \"f32\" or \"u16\", got {other:?}"
+            )),
         }
     }
 }

@@ -26,11 +26,19 @@ use crate::validate::{InputError, Limits};
 #[derive(Clone, Debug, thiserror::Error)]
 pub enum PrepareError {
     #[error("observation {robot}/{step} was neither received nor available from the coordinator's store: {detail}")]
-    Unavailable { robot: String, step: u64, detail: String },
+    Unavailable {
+        robot: String,
+        step: u64,
+        detail: String,
+    },
     #[error("stored observation {robot}/{step} is invalid: {0}", robot = .1, step = .2)]
     Invalid(InputError, String, u64),
     #[error("preparing observation {robot}/{step} failed: {detail}")]
-    Failed { robot: String, step: u64, detail: String },
+    Failed {
+        robot: String,
+        step: u64,
+        detail: String,
+    },
 }
 
 /// The work to do on each valid observation, e.g. a replica's scene encoding.
@@ -80,8 +88,16 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
         let pending = async move {
             match handle.await {
                 Ok(Ok(v)) => Ok(v),
-                Ok(Err(detail)) => Err(PrepareError::Failed { robot: r, step: s, detail }),
-                Err(join) => Err(PrepareError::Failed { robot: r, step: s, detail: join.to_string() }),
+                Ok(Err(detail)) => Err(PrepareError::Failed {
+                    robot: r,
+                    step: s,
+                    detail,
+                }),
+                Err(join) => Err(PrepareError::Failed {
+                    robot: r,
+                    step: s,
+                    detail: join.to_string(),
+                }),
             }
         }
         .boxed()
@@ -94,7 +110,11 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
             while q.len() > self.keep {
                 // Evict the oldest step, not the oldest arrival: a late duplicate of an old
                 // step must not push out the newest.
-                let oldest = q.iter().enumerate().min_by_key(|(_, (st, _))| *st).map(|(i, _)| i);
+                let oldest = q
+                    .iter()
+                    .enumerate()
+                    .min_by_key(|(_, (st, _))| *st)
+                    .map(|(i, _)| i);
                 if let Some(i) = oldest {
                     q.remove(i);
                 }
@@ -105,7 +125,11 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
 
     fn lookup(&self, robot: &str, step: u64) -> Option<Pending<T>> {
         let slots = self.slots.lock().expect("cache lock");
-        slots.get(robot)?.iter().find(|(s, _)| *s == step).map(|(_, p)| p.clone())
+        slots
+            .get(robot)?
+            .iter()
+            .find(|(s, _)| *s == step)
+            .map(|(_, p)| p.clone())
     }
 
     /// The prepared value for `robot`'s `step`: from the cache, after waiting up to
@@ -121,13 +145,17 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
         if let Some(p) = self.wait_for(robot, step, patience.arrival_grace).await {
             return p.await.map(|v| (v, false));
         }
-        let obs = self.fetch(session, robot, step, patience.fetch_timeout).await?;
+        let obs = self
+            .fetch(session, robot, step, patience.fetch_timeout)
+            .await?;
         self.offer(obs);
-        let p = self.lookup(robot, step).ok_or_else(|| PrepareError::Unavailable {
-            robot: robot.into(),
-            step,
-            detail: "evicted right after fetching; the robot is far ahead of this query".into(),
-        })?;
+        let p = self
+            .lookup(robot, step)
+            .ok_or_else(|| PrepareError::Unavailable {
+                robot: robot.into(),
+                step,
+                detail: "evicted right after fetching; the robot is far ahead of this query".into(),
+            })?;
         p.await.map(|v| (v, true))
     }
 
@@ -154,11 +182,16 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
         step: u64,
         timeout: Duration,
     ) -> Result<Observation, PrepareError> {
-        let unavailable = |detail: String| PrepareError::Unavailable { robot: robot.into(), step, detail };
+        let unavailable = |detail: String| PrepareError::Unavailable {
+            robot: robot.into(),
+            step,
+            detail,
+        };
         let replies = session
             .get(keys::stored_observation(robot, step))
             .target(QueryTarget::BestMatching)
             .consolidation(ConsolidationMode::None)
+            .express(true)
             .timeout(timeout)
             .await
             .map_err(|e| unavailable(e.to_string()))?;
@@ -194,7 +227,9 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
                     s = sub.recv_async() => match s { Ok(s) => s, Err(_) => return },
                 };
                 let key = sample.key_expr().as_str();
-                let Some(robot) = keys::robot_of(key) else { continue };
+                let Some(robot) = keys::robot_of(key) else {
+                    continue;
+                };
                 let bytes = sample.payload().to_bytes();
                 match protocol::decode_observation(&bytes, robot, &self.limits) {
                     Ok(obs) => self.offer(obs),

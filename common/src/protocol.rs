@@ -139,17 +139,22 @@ pub fn decode<T: DeserializeOwned>(bytes: &[u8], limits: &Limits) -> Result<T, I
     rmp_serde::from_slice::<T>(bytes).map_err(|e| {
         // A message from a newer or older protocol may not even parse; say so precisely.
         match rmp_serde::from_slice::<VersionOnly>(bytes) {
-            Ok(h) if h.v != PROTOCOL_VERSION => {
-                InputError::UnsupportedVersion { got: h.v, supported: PROTOCOL_VERSION }
-            }
-            _ => InputError::Malformed { message: e.to_string() },
+            Ok(h) if h.v != PROTOCOL_VERSION => InputError::UnsupportedVersion {
+                got: h.v,
+                supported: PROTOCOL_VERSION,
+            },
+            _ => InputError::Malformed {
+                message: e.to_string(),
+            },
         }
     })
 }
 
 /// Reads the `step` of an observation that failed to decode or validate, for the rejection.
 pub fn peek_step(bytes: &[u8]) -> Option<u64> {
-    rmp_serde::from_slice::<StepOnly>(bytes).ok().map(|s| s.step)
+    rmp_serde::from_slice::<StepOnly>(bytes)
+        .ok()
+        .map(|s| s.step)
 }
 
 /// Decodes and validates an observation published on the key of robot `robot_from_key`.

@@ -48,22 +48,44 @@ impl Default for Limits {
 pub enum InputError {
     #[error("malformed message: {message}")]
     Malformed { message: String },
-    #[error("unsupported format version {got} in field `v`; this build speaks version {supported}")]
+    #[error(
+        "unsupported format version {got} in field `v`; this build speaks version {supported}"
+    )]
     UnsupportedVersion { got: u32, supported: u32 },
     #[error("field `{field}` is {size} bytes, over the limit of {limit}")]
-    TooLarge { field: String, size: usize, limit: usize },
+    TooLarge {
+        field: String,
+        size: usize,
+        limit: usize,
+    },
     #[error("field `{field}` has {got} elements, expected {expected}")]
-    SizeMismatch { field: String, expected: usize, got: usize },
+    SizeMismatch {
+        field: String,
+        expected: usize,
+        got: usize,
+    },
     #[error("field `{field}` holds a non-finite value at element {index}")]
     NonFinite { field: String, index: usize },
     #[error("field `{field}` is {value}, outside the allowed range {allowed}")]
-    OutOfRange { field: String, value: String, allowed: String },
+    OutOfRange {
+        field: String,
+        value: String,
+        allowed: String,
+    },
     #[error("field `{field}` must not be empty")]
     Empty { field: String },
     #[error("field `{field}` is {value:?}, which is not a valid id (1 to {max_bytes} bytes of A-Z a-z 0-9 _ - .)")]
-    InvalidId { field: String, value: String, max_bytes: usize },
+    InvalidId {
+        field: String,
+        value: String,
+        max_bytes: usize,
+    },
     #[error("field `{field}` is {value:?}, but the key expression says {expected:?}")]
-    KeyMismatch { field: String, value: String, expected: String },
+    KeyMismatch {
+        field: String,
+        value: String,
+        expected: String,
+    },
 }
 
 impl InputError {
@@ -128,7 +150,9 @@ pub fn check_message_size(field: &str, len: usize, limits: &Limits) -> Result<()
 pub fn check_id(field: &str, id: &str, limits: &Limits) -> Result<(), InputError> {
     let ok = !id.is_empty()
         && id.len() <= limits.max_id_bytes
-        && id.bytes().all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.');
+        && id
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-' || b == b'.');
     if ok {
         Ok(())
     } else {
@@ -155,7 +179,10 @@ pub fn check_k(k: u32, limits: &Limits) -> Result<(), InputError> {
 /// Checks a sampling temperature.
 pub fn check_temperature(t: f32, limits: &Limits) -> Result<(), InputError> {
     if !t.is_finite() {
-        return Err(InputError::NonFinite { field: "temperature".into(), index: 0 });
+        return Err(InputError::NonFinite {
+            field: "temperature".into(),
+            index: 0,
+        });
     }
     if !(0.0..=limits.max_temperature).contains(&t) {
         return Err(InputError::OutOfRange {
@@ -169,7 +196,10 @@ pub fn check_temperature(t: f32, limits: &Limits) -> Result<(), InputError> {
 
 fn check_finite(field: &str, values: &[f32]) -> Result<(), InputError> {
     match values.iter().position(|v| !v.is_finite()) {
-        Some(index) => Err(InputError::NonFinite { field: field.into(), index }),
+        Some(index) => Err(InputError::NonFinite {
+            field: field.into(),
+            index,
+        }),
         None => Ok(()),
     }
 }
@@ -214,7 +244,10 @@ fn check_camera(prefix: &str, cam: &Camera, limits: &Limits) -> Result<(), Input
             for (i, b) in depth.data.chunks_exact(4).enumerate() {
                 let v = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
                 if !v.is_finite() {
-                    return Err(InputError::NonFinite { field: f("depth.data"), index: i });
+                    return Err(InputError::NonFinite {
+                        field: f("depth.data"),
+                        index: i,
+                    });
                 }
                 if v < 0.0 {
                     return Err(InputError::OutOfRange {
@@ -253,7 +286,8 @@ fn check_camera(prefix: &str, cam: &Camera, limits: &Limits) -> Result<(), Input
 /// A camera-to-base transform must be rigid: orthonormal rotation, last row `0 0 0 1`.
 fn check_rigid(field: &str, m: &[f32; 16]) -> Result<(), InputError> {
     const TOL: f32 = 1e-3;
-    let bottom_ok = m[12].abs() < TOL && m[13].abs() < TOL && m[14].abs() < TOL && (m[15] - 1.0).abs() < TOL;
+    let bottom_ok =
+        m[12].abs() < TOL && m[13].abs() < TOL && m[14].abs() < TOL && (m[15] - 1.0).abs() < TOL;
     let col = |c: usize| [m[c], m[4 + c], m[8 + c]];
     let dot = |a: [f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     let mut rotation_ok = true;
@@ -269,7 +303,8 @@ fn check_rigid(field: &str, m: &[f32; 16]) -> Result<(), InputError> {
         Err(InputError::OutOfRange {
             field: field.into(),
             value: format!("{m:?}"),
-            allowed: "a rigid transform (orthonormal rotation, last row 0 0 0 1, tolerance 1e-3)".into(),
+            allowed: "a rigid transform (orthonormal rotation, last row 0 0 0 1, tolerance 1e-3)"
+                .into(),
         })
     }
 }
@@ -284,7 +319,9 @@ pub fn check_observation(obs: &Observation, limits: &Limits) -> Result<(), Input
     }
     check_id("robot", &obs.robot, limits)?;
     if obs.instruction.trim().is_empty() {
-        return Err(InputError::Empty { field: "instruction".into() });
+        return Err(InputError::Empty {
+            field: "instruction".into(),
+        });
     }
     if obs.instruction.len() > limits.max_instruction_bytes {
         return Err(InputError::TooLarge {

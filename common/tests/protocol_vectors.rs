@@ -27,11 +27,22 @@ fn observation_f32() -> Observation {
             height: 2,
             rgb: vec![255, 0, 0, 0, 255, 0, 0, 0, 255, 128, 128, 128],
             depth: Depth::from_metres(&[0.5, 0.75, 0.0, 1.25]),
-            intrinsics: Intrinsics { fx: 2.0, fy: 2.0, cx: 1.0, cy: 1.0 },
-            extrinsics: [1.0, 0.0, 0.0, 0.25, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.5, 0.0, 0.0, 0.0, 1.0],
+            intrinsics: Intrinsics {
+                fx: 2.0,
+                fy: 2.0,
+                cx: 1.0,
+                cy: 1.0,
+            },
+            extrinsics: [
+                1.0, 0.0, 0.0, 0.25, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.5, 0.0, 0.0, 0.0, 1.0,
+            ],
         },
         wrist_camera: None,
-        state: RobotState { ee_position: [0.25, -0.125, 0.5], ee_orientation: [0.0, 0.0, 0.0, 1.0], gripper: 1.0 },
+        state: RobotState {
+            ee_position: [0.25, -0.125, 0.5],
+            ee_orientation: [0.0, 0.0, 0.0, 1.0],
+            gripper: 1.0,
+        },
     }
 }
 
@@ -65,24 +76,41 @@ fn decision() -> DecisionRecord {
         v: PROTOCOL_VERSION,
         robot: "arm-1".into(),
         step: 7,
-        candidates: vec![[0.01, -0.02, 0.005, 0.0, 0.0, 0.125, 1.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]],
+        candidates: vec![
+            [0.01, -0.02, 0.005, 0.0, 0.0, 0.125, 1.0],
+            [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        ],
         scores: vec![Some(1.5), None],
         scored_by: vec![Some("verifier-0".into()), None],
         reasoning: vec![None, None],
         chosen: Some(0),
         action: Some([0.01, -0.02, 0.005, 0.0, 0.0, 0.125, 1.0]),
-        timings: StageTimings { sample_ms: 20.5, verify_ms: 10.25, select_ms: 0.0, publish_ms: 0.125, total_ms: 31.0 },
-        flags: StepFlags { degraded: true, ..Default::default() },
+        timings: StageTimings {
+            sample_ms: 20.5,
+            verify_ms: 10.25,
+            select_ms: 0.0,
+            publish_ms: 0.125,
+            total_ms: 31.0,
+        },
+        flags: StepFlags {
+            degraded: true,
+            ..Default::default()
+        },
         note: Some("1 of 2 candidates scored before the deadline".into()),
     }
 }
 
 fn rejection() -> Rejection {
-    let err = verispace_common::InputError::Empty { field: "instruction".into() };
+    let err = verispace_common::InputError::Empty {
+        field: "instruction".into(),
+    };
     Rejection::new("arm-1", Some(9), &err)
 }
 
-fn check<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug>(name: &str, msg: &T) {
+fn check<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fmt::Debug>(
+    name: &str,
+    msg: &T,
+) {
     let bytes = protocol::encode(msg);
     let path = vectors_dir().join(format!("{name}.hex"));
     if std::env::var_os("VERISPACE_WRITE_VECTORS").is_some() {
@@ -90,7 +118,11 @@ fn check<T: serde::Serialize + serde::de::DeserializeOwned + PartialEq + std::fm
     }
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let expected = hex::decode(text.trim()).expect("hex");
-    assert_eq!(hex::encode(&bytes), hex::encode(&expected), "{name}: encoding changed");
+    assert_eq!(
+        hex::encode(&bytes),
+        hex::encode(&expected),
+        "{name}: encoding changed"
+    );
     let back: T = protocol::decode(&expected, &Limits::default()).unwrap();
     assert_eq!(&back, msg, "{name}: decoding changed");
 }
@@ -120,14 +152,21 @@ fn canonical_observations_are_valid() {
 fn a_future_version_is_named_as_such() {
     let mut obs = observation_f32();
     obs.v = 2;
-    let err = protocol::decode_observation(&protocol::encode(&obs), "arm-1", &Limits::default()).unwrap_err();
+    let err = protocol::decode_observation(&protocol::encode(&obs), "arm-1", &Limits::default())
+        .unwrap_err();
     assert_eq!(err.reason(), "version");
     #[derive(serde::Serialize)]
     struct Other {
         v: u32,
         something: String,
     }
-    let err = protocol::decode::<Observation>(&protocol::encode(&Other { v: 3, something: "x".into() }), &Limits::default())
-        .unwrap_err();
+    let err = protocol::decode::<Observation>(
+        &protocol::encode(&Other {
+            v: 3,
+            something: "x".into(),
+        }),
+        &Limits::default(),
+    )
+    .unwrap_err();
     assert!(err.to_string().contains("version 3"), "{err}");
 }

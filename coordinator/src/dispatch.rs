@@ -23,8 +23,12 @@ pub enum AttemptError {
 
 /// Sends one score request to one replica.
 pub trait ScoreTransport: Send + Sync {
-    fn score(&self, replica: &str, request: ScoreRequest, timeout: Duration)
-        -> BoxFuture<'static, Result<ScoreReply, AttemptError>>;
+    fn score(
+        &self,
+        replica: &str,
+        request: ScoreRequest,
+        timeout: Duration,
+    ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>>;
 }
 
 /// The knobs of dispatching, from the coordinator's config.
@@ -69,8 +73,15 @@ pub fn split(k: usize, replicas: usize, subset_size: usize) -> Vec<std::ops::Ran
     if k == 0 {
         return Vec::new();
     }
-    let size = if subset_size == 0 { k.div_ceil(replicas.max(1)) } else { subset_size };
-    (0..k).step_by(size).map(|start| start..(start + size).min(k)).collect()
+    let size = if subset_size == 0 {
+        k.div_ceil(replicas.max(1))
+    } else {
+        subset_size
+    };
+    (0..k)
+        .step_by(size)
+        .map(|start| start..(start + size).min(k))
+        .collect()
 }
 
 /// Scores `candidates` on `replicas` (a snapshot of the live set), re-dispatching failed
@@ -102,28 +113,32 @@ pub async fn verify(
     let mut failed: HashSet<String> = HashSet::new();
     let mut pending = FuturesUnordered::new();
 
-    let launch = |subset: usize, replica: String, redispatch: bool, pending: &mut FuturesUnordered<_>| {
-        let left = deadline.saturating_duration_since(Instant::now());
-        let share = left.mul_f32(policy.replica_share.clamp(0.05, 1.0));
-        let timeout = share.max(policy.min_attempt).min(left);
-        let request = ScoreRequest {
-            robot: robot.to_string(),
-            step,
-            candidates: subsets[subset]
-                .clone()
-                .map(|i| IndexedAction { index: i as u32, action: candidates[i] })
-                .collect(),
-        };
-        let fut = transport.score(&replica, request, timeout);
-        let started = Instant::now();
-        pending.push(async move {
-            let r = match tokio::time::timeout(timeout, fut).await {
-                Ok(r) => r,
-                Err(_) => Err(AttemptError::Timeout),
+    let launch =
+        |subset: usize, replica: String, redispatch: bool, pending: &mut FuturesUnordered<_>| {
+            let left = deadline.saturating_duration_since(Instant::now());
+            let share = left.mul_f32(policy.replica_share.clamp(0.05, 1.0));
+            let timeout = share.max(policy.min_attempt).min(left);
+            let request = ScoreRequest {
+                robot: robot.to_string(),
+                step,
+                candidates: subsets[subset]
+                    .clone()
+                    .map(|i| IndexedAction {
+                        index: i as u32,
+                        action: candidates[i],
+                    })
+                    .collect(),
             };
-            (subset, replica, redispatch, started.elapsed(), r)
-        });
-    };
+            let fut = transport.score(&replica, request, timeout);
+            let started = Instant::now();
+            pending.push(async move {
+                let r = match tokio::time::timeout(timeout, fut).await {
+                    Ok(r) => r,
+                    Err(_) => Err(AttemptError::Timeout),
+                };
+                (subset, replica, redispatch, started.elapsed(), r)
+            });
+        };
 
     for s in 0..subsets.len() {
         let replica = replicas[(s + rotation) % replicas.len()].clone();
@@ -136,7 +151,9 @@ pub async fn verify(
             n = pending.next() => n,
             _ = tokio::time::sleep_until(deadline) => None,
         };
-        let Some((subset, replica, redispatch, elapsed, result)) = next else { break };
+        let Some((subset, replica, redispatch, elapsed, result)) = next else {
+            break;
+        };
         *in_flight.entry(replica.clone()).or_default() -= 1;
         let range = subsets[subset].clone();
         let result = result.and_then(|reply| {
@@ -152,7 +169,9 @@ pub async fn verify(
             }
             if let Some(r) = &reply.reasoning {
                 if r.len() != range.len() {
-                    return Err(AttemptError::Failed("reasoning does not match the candidates".into()));
+                    return Err(AttemptError::Failed(
+                        "reasoning does not match the candidates".into(),
+                    ));
                 }
             }
             Ok(reply)
@@ -164,11 +183,21 @@ pub async fn verify(
                     out.scored_by[i] = Some(replica.clone());
                     out.reasoning[i] = reply.reasoning.as_ref().map(|r| r[j].clone());
                 }
-                out.attempts.push(Attempt { replica, elapsed, result: Ok(()), redispatch });
+                out.attempts.push(Attempt {
+                    replica,
+                    elapsed,
+                    result: Ok(()),
+                    redispatch,
+                });
             }
             Err(e) => {
                 tracing::warn!(%replica, error = ?e, subset, "scoring attempt failed");
-                out.attempts.push(Attempt { replica: replica.clone(), elapsed, result: Err(e), redispatch });
+                out.attempts.push(Attempt {
+                    replica: replica.clone(),
+                    elapsed,
+                    result: Err(e),
+                    redispatch,
+                });
                 failed.insert(replica);
                 let left = deadline.saturating_duration_since(Instant::now());
                 if left < policy.min_attempt {
@@ -213,7 +242,12 @@ mod tests {
         calls: Mutex<Vec<String>>,
     }
     impl ScoreTransport for Scripted {
-        fn score(&self, replica: &str, req: ScoreRequest, _t: Duration) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
+        fn score(
+            &self,
+            replica: &str,
+            req: ScoreRequest,
+            _t: Duration,
+        ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
             self.calls.lock().unwrap().push(replica.to_string());
             let replica = replica.to_string();
             async move {
@@ -235,38 +269,79 @@ mod tests {
     }
 
     fn cands(k: usize) -> Vec<Action> {
-        (0..k).map(|i| Action([i as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])).collect()
+        (0..k)
+            .map(|i| Action([i as f32, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]))
+            .collect()
     }
 
-    const POLICY: DispatchPolicy =
-        DispatchPolicy { subset_size: 0, replica_share: 0.5, min_attempt: Duration::from_millis(5) };
+    const POLICY: DispatchPolicy = DispatchPolicy {
+        subset_size: 0,
+        replica_share: 0.5,
+        min_attempt: Duration::from_millis(5),
+    };
 
     #[tokio::test]
     async fn failed_and_hung_subsets_are_redispatched() {
-        let t = Scripted { calls: Mutex::new(vec![]) };
-        let replicas: Vec<String> = ["bad", "good", "slow"].iter().map(|s| s.to_string()).collect();
+        let t = Scripted {
+            calls: Mutex::new(vec![]),
+        };
+        let replicas: Vec<String> = ["bad", "good", "slow"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
         let live = {
             let r = replicas.clone();
             move || r.clone()
         };
         let deadline = Instant::now() + Duration::from_millis(400);
-        let v = verify(&t, &replicas, &live, "arm", 1, &cands(9), deadline, 0, POLICY).await;
+        let v = verify(
+            &t,
+            &replicas,
+            &live,
+            "arm",
+            1,
+            &cands(9),
+            deadline,
+            0,
+            POLICY,
+        )
+        .await;
         assert_eq!(v.scored(), 9, "{v:?}");
         assert!(v.scored_by.iter().all(|r| r.as_deref() == Some("good")));
         assert_eq!(v.scores[4], Some(4.0));
         let redispatched = v.attempts.iter().filter(|a| a.redispatch).count();
         assert_eq!(redispatched, 2, "{:?}", v.attempts);
-        assert!(v.attempts.iter().any(|a| a.replica == "slow" && a.result == Err(AttemptError::Timeout)));
+        assert!(v
+            .attempts
+            .iter()
+            .any(|a| a.replica == "slow" && a.result == Err(AttemptError::Timeout)));
     }
 
     #[tokio::test]
     async fn nothing_scored_when_every_replica_fails() {
-        let t = Scripted { calls: Mutex::new(vec![]) };
+        let t = Scripted {
+            calls: Mutex::new(vec![]),
+        };
         let replicas = vec!["bad".to_string()];
         let live = || vec!["bad".to_string()];
         let deadline = Instant::now() + Duration::from_millis(100);
-        let v = verify(&t, &replicas, &live, "arm", 1, &cands(4), deadline, 0, POLICY).await;
+        let v = verify(
+            &t,
+            &replicas,
+            &live,
+            "arm",
+            1,
+            &cands(4),
+            deadline,
+            0,
+            POLICY,
+        )
+        .await;
         assert_eq!(v.scored(), 0);
-        assert_eq!(t.calls.lock().unwrap().len(), 1, "a failed replica is not retried in the same step");
+        assert_eq!(
+            t.calls.lock().unwrap().len(),
+            1,
+            "a failed replica is not retried in the same step"
+        );
     }
 }

@@ -28,9 +28,13 @@ use zenoh::bytes::ZBytes;
 use zenoh::qos::CongestionControl;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
-use verispace_common::internal::{self, ErrorReply, SampleReply, SampleRequest, ScoreReply, ScoreRequest};
+use verispace_common::internal::{
+    self, ErrorReply, SampleReply, SampleRequest, ScoreReply, ScoreRequest,
+};
 use verispace_common::net::ZenohSettings;
-use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection, StageTimings, StepFlags, PROTOCOL_VERSION};
+use verispace_common::protocol::{
+    self, ActionMsg, DecisionRecord, Rejection, StageTimings, StepFlags, PROTOCOL_VERSION,
+};
 use verispace_common::{keys, telemetry, validate, Action, Limits, Observation};
 
 use dispatch::{AttemptError, DispatchPolicy, ScoreTransport};
@@ -124,12 +128,16 @@ impl Config {
     fn check(&self) -> Result<(), CoordinatorError> {
         let bad = |m: String| Err(CoordinatorError::Config(m));
         validate::check_k(self.k, &self.limits).or_else(|e| bad(e.to_string()))?;
-        validate::check_temperature(self.temperature, &self.limits).or_else(|e| bad(e.to_string()))?;
+        validate::check_temperature(self.temperature, &self.limits)
+            .or_else(|e| bad(e.to_string()))?;
         if self.step_deadline_ms == 0 {
             return bad("step_deadline_ms must be positive".into());
         }
         if !(self.replica_share > 0.0 && self.replica_share <= 1.0) {
-            return bad(format!("replica_share is {}, expected a fraction in (0, 1]", self.replica_share));
+            return bad(format!(
+                "replica_share is {}, expected a fraction in (0, 1]",
+                self.replica_share
+            ));
         }
         Ok(())
     }
@@ -175,19 +183,35 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         let m = metrics.clone();
         move |id: &str| m.replica_joined(id)
     };
-    let replicas =
-        LiveSet::track(&session, keys::ALL_REPLICAS_ALIVE, metrics.live_replicas.clone(), on_join, shutdown.clone())
-            .await?;
-    let samplers =
-        LiveSet::track(&session, keys::ALL_SAMPLERS_ALIVE, metrics.live_samplers.clone(), |_| {}, shutdown.clone())
-            .await?;
+    let replicas = LiveSet::track(
+        &session,
+        keys::ALL_REPLICAS_ALIVE,
+        metrics.live_replicas.clone(),
+        on_join,
+        shutdown.clone(),
+    )
+    .await?;
+    let samplers = LiveSet::track(
+        &session,
+        keys::ALL_SAMPLERS_ALIVE,
+        metrics.live_samplers.clone(),
+        |_| {},
+        shutdown.clone(),
+    )
+    .await?;
     let ready = {
         let (r, s) = (replicas.clone(), samplers.clone());
         Arc::new(move || !r.is_empty() && !s.is_empty())
     };
     // Subscribe before announcing readiness, so a robot that waits for `/ready` is heard.
     let observations = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
-    let (_addr, http) = telemetry::serve_http(config.http_addr, registry, ready, shutdown.clone().cancelled_owned()).await?;
+    let (_addr, http) = telemetry::serve_http(
+        config.http_addr,
+        registry,
+        ready,
+        shutdown.clone().cancelled_owned(),
+    )
+    .await?;
 
     let shared = Arc::new(Shared {
         config,
@@ -198,7 +222,9 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         store: Mutex::new(HashMap::new()),
         next_sampler: AtomicUsize::new(0),
     });
-    let store_queryable = session.declare_queryable(keys::ALL_STORED_OBSERVATIONS).await?;
+    let store_queryable = session
+        .declare_queryable(keys::ALL_STORED_OBSERVATIONS)
+        .await?;
     let store_task = {
         let shared = shared.clone();
         let shutdown = shutdown.clone();
@@ -208,19 +234,31 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
                     _ = shutdown.cancelled() => return,
                     q = store_queryable.recv_async() => match q { Ok(q) => q, Err(_) => return },
                 };
-                let found = keys::parse_stored_observation(query.key_expr().as_str()).and_then(|(robot, step)| {
-                    let store = shared.store.lock().expect("store lock");
-                    store.get(robot)?.iter().find(|(s, _)| *s == step).map(|(_, b)| b.clone())
-                });
+                let found = keys::parse_stored_observation(query.key_expr().as_str()).and_then(
+                    |(robot, step)| {
+                        let store = shared.store.lock().expect("store lock");
+                        store
+                            .get(robot)?
+                            .iter()
+                            .find(|(s, _)| *s == step)
+                            .map(|(_, b)| b.clone())
+                    },
+                );
                 let sent = match found {
                     Some(bytes) => {
                         shared.metrics.observations_served.inc();
-                        query.reply(query.key_expr().clone(), bytes).await
+                        query
+                            .reply(query.key_expr().clone(), bytes)
+                            .express(true)
+                            .await
                     }
                     None => {
                         let err = ErrorReply {
                             kind: "not_found".into(),
-                            message: format!("{} is not in the coordinator's store", query.key_expr()),
+                            message: format!(
+                                "{} is not in the coordinator's store",
+                                query.key_expr()
+                            ),
                         };
                         query.reply_err(internal::encode(&err)).await
                     }
@@ -232,7 +270,11 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         })
     };
 
-    tracing::info!(k = shared.config.k, deadline_ms = shared.config.step_deadline_ms, "coordinator running");
+    tracing::info!(
+        k = shared.config.k,
+        deadline_ms = shared.config.step_deadline_ms,
+        "coordinator running"
+    );
     let mut lanes: HashMap<String, Arc<Lane>> = HashMap::new();
     loop {
         let sample = tokio::select! {
@@ -240,7 +282,9 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
             s = observations.recv_async() => match s { Ok(s) => s, Err(_) => break },
         };
         let arrived = Instant::now();
-        let Some(robot) = keys::robot_of(sample.key_expr().as_str()).map(str::to_string) else { continue };
+        let Some(robot) = keys::robot_of(sample.key_expr().as_str()).map(str::to_string) else {
+            continue;
+        };
         let payload = sample.payload().clone();
         let bytes = payload.to_bytes();
         let obs = match validate::check_id("robot", &robot, &shared.config.limits)
@@ -248,7 +292,11 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         {
             Ok(obs) => obs,
             Err(e) => {
-                shared.metrics.rejected.with_label_values(&[e.reason()]).inc();
+                shared
+                    .metrics
+                    .rejected
+                    .with_label_values(&[e.reason()])
+                    .inc();
                 let step = protocol::peek_step(&bytes);
                 tracing::warn!(%robot, ?step, error = %e, "observation refused");
                 let rejection = protocol::encode(&Rejection::new(&robot, step, &e));
@@ -271,10 +319,18 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         }
         let lane = lanes.entry(robot.clone()).or_insert_with(|| {
             let lane = Arc::new(Lane::default());
-            tokio::spawn(robot_worker(shared.clone(), robot.clone(), lane.clone(), shutdown.clone()));
+            tokio::spawn(robot_worker(
+                shared.clone(),
+                robot.clone(),
+                lane.clone(),
+                shutdown.clone(),
+            ));
             lane
         });
-        let replaced = lane.latest.lock().expect("lane lock").replace(Arrival { obs: Arc::new(obs), arrived });
+        let replaced = lane.latest.lock().expect("lane lock").replace(Arrival {
+            obs: Arc::new(obs),
+            arrived,
+        });
         lane.newer_arrived.store(true, Ordering::Relaxed);
         lane.wake.notify_one();
         if let Some(old) = replaced {
@@ -291,10 +347,16 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
                 chosen: None,
                 action: None,
                 timings: StageTimings::default(),
-                flags: StepFlags { superseded: true, ..Default::default() },
+                flags: StepFlags {
+                    superseded: true,
+                    ..Default::default()
+                },
                 note: Some("a newer observation arrived before this one's step started".into()),
             };
-            if let Err(e) = session.put(keys::decision(&robot), protocol::encode(&record)).await {
+            if let Err(e) = session
+                .put(keys::decision(&robot), protocol::encode(&record))
+                .await
+            {
                 tracing::warn!(error = %e, "could not publish a decision record");
             }
         }
@@ -305,12 +367,26 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
     Ok(())
 }
 
-async fn robot_worker(shared: Arc<Shared>, robot: String, lane: Arc<Lane>, shutdown: CancellationToken) {
+async fn robot_worker(
+    shared: Arc<Shared>,
+    robot: String,
+    lane: Arc<Lane>,
+    shutdown: CancellationToken,
+) {
     let publish = |key: String| {
         let session = shared.session.clone();
-        async move { session.declare_publisher(key).congestion_control(CongestionControl::Block).express(true).await }
+        async move {
+            session
+                .declare_publisher(key)
+                .congestion_control(CongestionControl::Block)
+                .express(true)
+                .await
+        }
     };
-    let (action_pub, decision_pub) = match (publish(keys::action(&robot)).await, publish(keys::decision(&robot)).await) {
+    let (action_pub, decision_pub) = match (
+        publish(keys::action(&robot)).await,
+        publish(keys::decision(&robot)).await,
+    ) {
         (Ok(a), Ok(d)) => (a, d),
         (Err(e), _) | (_, Err(e)) => {
             tracing::error!(%robot, error = %e, "cannot declare the robot's publishers");
@@ -335,7 +411,9 @@ async fn robot_worker(shared: Arc<Shared>, robot: String, lane: Arc<Lane>, shutd
             robot: robot.clone(),
             step: arrival.obs.step,
             action: action.0,
-            verified: record.chosen.is_some() && !record.flags.fallback && !record.flags.skipped_verification,
+            verified: record.chosen.is_some()
+                && !record.flags.fallback
+                && !record.flags.skipped_verification,
             flags: record.flags,
         };
         if let Err(e) = action_pub.put(protocol::encode(&msg)).await {
@@ -345,7 +423,11 @@ async fn robot_worker(shared: Arc<Shared>, robot: String, lane: Arc<Lane>, shutd
         let total = arrival.arrived.elapsed();
         record.timings.publish_ms = ms(publish_time);
         record.timings.total_ms = ms(total);
-        shared.metrics.stage.with_label_values(&["publish"]).observe(publish_time.as_secs_f64());
+        shared
+            .metrics
+            .stage
+            .with_label_values(&["publish"])
+            .observe(publish_time.as_secs_f64());
         shared.metrics.step.observe(total.as_secs_f64());
         if let Err(e) = decision_pub.put(protocol::encode(&record)).await {
             span.in_scope(|| tracing::warn!(error = %e, "could not publish the decision record"));
@@ -381,7 +463,11 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     let sampled = sample(shared, obs, deadline).await;
     let sample_time = t0.elapsed();
     record.timings.sample_ms = ms(sample_time);
-    shared.metrics.stage.with_label_values(&["sample"]).observe(sample_time.as_secs_f64());
+    shared
+        .metrics
+        .stage
+        .with_label_values(&["sample"])
+        .observe(sample_time.as_secs_f64());
     let (candidates, skip) = match sampled {
         Ok(reply) => (reply.candidates, reply.skip_verification),
         Err(message) => {
@@ -411,7 +497,9 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
         if replicas.is_empty() {
             record.note = Some("no live verifier replica".into());
         }
-        let transport = ZenohTransport { session: shared.session.clone() };
+        let transport = ZenohTransport {
+            session: shared.session.clone(),
+        };
         let live = {
             let set = shared.replicas.clone();
             move || set.snapshot()
@@ -422,14 +510,31 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
             min_attempt: Duration::from_millis(config.min_attempt_ms),
         };
         let rotation = obs.step as usize;
-        let v = dispatch::verify(&transport, &replicas, &live, &obs.robot, obs.step, &candidates, deadline, rotation, policy)
-            .await;
+        let v = dispatch::verify(
+            &transport,
+            &replicas,
+            &live,
+            &obs.robot,
+            obs.step,
+            &candidates,
+            deadline,
+            rotation,
+            policy,
+        )
+        .await;
         for a in &v.attempts {
             let m = &shared.metrics;
             match &a.result {
-                Ok(()) => m.replica_latency.with_label_values(&[&a.replica]).observe(a.elapsed.as_secs_f64()),
-                Err(AttemptError::Timeout) => m.replica_timeouts.with_label_values(&[&a.replica]).inc(),
-                Err(AttemptError::Failed(_)) => m.replica_errors.with_label_values(&[&a.replica]).inc(),
+                Ok(()) => m
+                    .replica_latency
+                    .with_label_values(&[&a.replica])
+                    .observe(a.elapsed.as_secs_f64()),
+                Err(AttemptError::Timeout) => {
+                    m.replica_timeouts.with_label_values(&[&a.replica]).inc()
+                }
+                Err(AttemptError::Failed(_)) => {
+                    m.replica_errors.with_label_values(&[&a.replica]).inc()
+                }
             }
             if a.redispatch {
                 m.redispatches.inc();
@@ -442,7 +547,11 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     }
     let verify_time = t1.elapsed();
     record.timings.verify_ms = ms(verify_time);
-    shared.metrics.stage.with_label_values(&["verify"]).observe(verify_time.as_secs_f64());
+    shared
+        .metrics
+        .stage
+        .with_label_values(&["verify"])
+        .observe(verify_time.as_secs_f64());
 
     let t2 = Instant::now();
     let best = record
@@ -459,7 +568,9 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
             let scored = record.scores.iter().filter(|s| s.is_some()).count();
             if scored < k {
                 record.flags.degraded = true;
-                record.note.get_or_insert_with(|| format!("{scored} of {k} candidates scored before the deadline"));
+                record.note.get_or_insert_with(|| {
+                    format!("{scored} of {k} candidates scored before the deadline")
+                });
                 shared.metrics.steps.with_label_values(&["degraded"]).inc();
             } else {
                 shared.metrics.steps.with_label_values(&["verified"]).inc();
@@ -469,9 +580,15 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
         }
         None => {
             record.flags.fallback = true;
-            shared.metrics.fallbacks.with_label_values(&[config.fallback.label()]).inc();
+            shared
+                .metrics
+                .fallbacks
+                .with_label_values(&[config.fallback.label()])
+                .inc();
             shared.metrics.steps.with_label_values(&["fallback"]).inc();
-            record.note.get_or_insert_with(|| "no candidate was scored before the deadline".into());
+            record
+                .note
+                .get_or_insert_with(|| "no candidate was scored before the deadline".into());
             match (config.fallback, candidates.first()) {
                 (Fallback::FirstCandidate, Some(first)) => {
                     record.chosen = Some(0);
@@ -484,28 +601,53 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     record.action = Some(action.0);
     let select_time = t2.elapsed();
     record.timings.select_ms = ms(select_time);
-    shared.metrics.stage.with_label_values(&["select"]).observe(select_time.as_secs_f64());
+    shared
+        .metrics
+        .stage
+        .with_label_values(&["select"])
+        .observe(select_time.as_secs_f64());
     (action, record)
 }
 
 /// Asks a live sampler (round-robin) for candidates.
-async fn sample(shared: &Shared, obs: &Observation, deadline: Instant) -> Result<SampleReply, String> {
+async fn sample(
+    shared: &Shared,
+    obs: &Observation,
+    deadline: Instant,
+) -> Result<SampleReply, String> {
     let config = &shared.config;
     let samplers = shared.samplers.snapshot();
     if samplers.is_empty() {
         return Err("no live sampler".into());
     }
     let sampler = &samplers[shared.next_sampler.fetch_add(1, Ordering::Relaxed) % samplers.len()];
-    let timeout = Duration::from_millis(config.sample_timeout_ms).min(deadline.saturating_duration_since(Instant::now()));
-    let request = SampleRequest { robot: obs.robot.clone(), step: obs.step, k: config.k, temperature: config.temperature };
-    let reply: SampleReply = query(&shared.session, keys::sampler(sampler), internal::encode(&request), timeout)
-        .await
-        .map_err(|e| format!("sampler {sampler}: {e:?}"))?;
+    let timeout = Duration::from_millis(config.sample_timeout_ms)
+        .min(deadline.saturating_duration_since(Instant::now()));
+    let request = SampleRequest {
+        robot: obs.robot.clone(),
+        step: obs.step,
+        k: config.k,
+        temperature: config.temperature,
+    };
+    let reply: SampleReply = query(
+        &shared.session,
+        keys::sampler(sampler),
+        internal::encode(&request),
+        timeout,
+    )
+    .await
+    .map_err(|e| format!("sampler {sampler}: {e:?}"))?;
     if reply.candidates.len() > config.k as usize {
-        return Err(format!("sampler {sampler} returned {} candidates for k = {}", reply.candidates.len(), config.k));
+        return Err(format!(
+            "sampler {sampler} returned {} candidates for k = {}",
+            reply.candidates.len(),
+            config.k
+        ));
     }
     if let Some(i) = reply.candidates.iter().position(|a| !a.is_finite()) {
-        return Err(format!("sampler {sampler} returned a non-finite candidate {i}"));
+        return Err(format!(
+            "sampler {sampler} returned a non-finite candidate {i}"
+        ));
     }
     Ok(reply)
 }
@@ -523,10 +665,14 @@ async fn query<T: serde::de::DeserializeOwned>(
             .payload(payload)
             .target(QueryTarget::BestMatching)
             .consolidation(ConsolidationMode::None)
+            .express(true)
             .timeout(timeout)
             .await
             .map_err(|e| AttemptError::Failed(e.to_string()))?;
-        let reply = replies.recv_async().await.map_err(|_| AttemptError::Failed("no reply (gone?)".into()))?;
+        let reply = replies
+            .recv_async()
+            .await
+            .map_err(|_| AttemptError::Failed("no reply (gone?)".into()))?;
         match reply.result() {
             Ok(sample) => internal::decode::<T>(&sample.payload().to_bytes())
                 .map_err(|e| AttemptError::Failed(format!("unreadable reply: {e}"))),
@@ -558,9 +704,15 @@ struct ZenohTransport {
 }
 
 impl ScoreTransport for ZenohTransport {
-    fn score(&self, replica: &str, request: ScoreRequest, timeout: Duration) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
+    fn score(
+        &self,
+        replica: &str,
+        request: ScoreRequest,
+        timeout: Duration,
+    ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
         let session = self.session.clone();
         let key = keys::score(replica);
-        async move { query::<ScoreReply>(&session, key, internal::encode(&request), timeout).await }.boxed()
+        async move { query::<ScoreReply>(&session, key, internal::encode(&request), timeout).await }
+            .boxed()
     }
 }

@@ -30,7 +30,11 @@ impl LiveSet {
         shutdown: CancellationToken,
     ) -> Result<Self, zenoh::Error> {
         let ids = Arc::new(RwLock::new(BTreeSet::new()));
-        let sub = session.liveliness().declare_subscriber(pattern).history(true).await?;
+        let sub = session
+            .liveliness()
+            .declare_subscriber(pattern)
+            .history(true)
+            .await?;
         let set = ids.clone();
         tokio::spawn(async move {
             loop {
@@ -38,7 +42,9 @@ impl LiveSet {
                     _ = shutdown.cancelled() => return,
                     s = sub.recv_async() => match s { Ok(s) => s, Err(_) => return },
                 };
-                let Some(id) = keys::id_of_alive(sample.key_expr().as_str()) else { continue };
+                let Some(id) = keys::id_of_alive(sample.key_expr().as_str()) else {
+                    continue;
+                };
                 let mut ids = set.write().expect("live set lock");
                 match sample.kind() {
                     SampleKind::Put => {
@@ -61,7 +67,12 @@ impl LiveSet {
 
     /// The members now, in id order.
     pub fn snapshot(&self) -> Vec<String> {
-        self.ids.read().expect("live set lock").iter().cloned().collect()
+        self.ids
+            .read()
+            .expect("live set lock")
+            .iter()
+            .cloned()
+            .collect()
     }
 
     pub fn is_empty(&self) -> bool {

@@ -54,10 +54,13 @@ impl Metrics {
 
     fn register(registry: &Registry) -> Self {
         fn reg<T: prometheus::core::Collector + Clone + 'static>(r: &Registry, m: T) -> T {
-            r.register(Box::new(m.clone())).expect("metric names are unique");
+            r.register(Box::new(m.clone()))
+                .expect("metric names are unique");
             m
         }
-        let hist_opts = |name: &str, help: &str| HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec());
+        let hist_opts = |name: &str, help: &str| {
+            HistogramOpts::new(name, help).buckets(LATENCY_BUCKETS.to_vec())
+        };
         let r = registry;
         Metrics {
             step: reg(r, Histogram::with_opts(hist_opts(

@@ -56,7 +56,9 @@ impl Default for AugmentConfig {
 pub enum AugmentConfigError {
     #[error("augmentation.initial_samples must be at least 1")]
     NoInitialSamples,
-    #[error("augmentation bounds of dimension {dim} are not ordered: lower {lower} > upper {upper}")]
+    #[error(
+        "augmentation bounds of dimension {dim} are not ordered: lower {lower} > upper {upper}"
+    )]
     Bounds { dim: usize, lower: f32, upper: f32 },
 }
 
@@ -75,7 +77,11 @@ impl<P: Policy> Augmented<P> {
         }
         for dim in 0..6 {
             if !(config.lower[dim] <= config.upper[dim]) {
-                return Err(AugmentConfigError::Bounds { dim, lower: config.lower[dim], upper: config.upper[dim] });
+                return Err(AugmentConfigError::Bounds {
+                    dim,
+                    lower: config.lower[dim],
+                    upper: config.upper[dim],
+                });
             }
         }
         let rng = match config.seed {
@@ -83,19 +89,34 @@ impl<P: Policy> Augmented<P> {
             None => StdRng::from_os_rng(),
         };
         let name = format!("{}+gaussian", inner.name());
-        Ok(Augmented { inner, config, rng: Mutex::new(rng), name })
+        Ok(Augmented {
+            inner,
+            config,
+            rng: Mutex::new(rng),
+            name,
+        })
     }
 
     /// Builds the candidate set from the initial samples; pure apart from the random draws.
     pub fn augment(&self, initial: &[Action], k: usize) -> Proposal {
         let c = &self.config;
         let first = initial[0];
-        if initial.iter().all(|a| a.max_abs_diff(&first) <= c.agreement_tolerance) {
-            return Proposal { candidates: vec![first], skip_verification: true };
+        if initial
+            .iter()
+            .all(|a| a.max_abs_diff(&first) <= c.agreement_tolerance)
+        {
+            return Proposal {
+                candidates: vec![first],
+                skip_verification: true,
+            };
         }
         let mut candidates: Vec<Action> = Vec::with_capacity(k);
         let push_unique = |cands: &mut Vec<Action>, a: Action| {
-            if cands.len() < k && !cands.iter().any(|b| b.max_abs_diff(&a) <= c.dedup_tolerance) {
+            if cands.len() < k
+                && !cands
+                    .iter()
+                    .any(|b| b.max_abs_diff(&a) <= c.dedup_tolerance)
+            {
                 cands.push(a);
             }
         };
@@ -125,7 +146,10 @@ impl<P: Policy> Augmented<P> {
             a[GRIPPER] = gripper;
             push_unique(&mut candidates, Action(a));
         }
-        Proposal { candidates, skip_verification: false }
+        Proposal {
+            candidates,
+            skip_verification: false,
+        }
     }
 }
 
@@ -141,9 +165,15 @@ impl<P: Policy> Policy for Augmented<P> {
         temperature: f32,
     ) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
         async move {
-            let initial = self.inner.propose(obs, self.config.initial_samples, temperature).await?;
+            let initial = self
+                .inner
+                .propose(obs, self.config.initial_samples, temperature)
+                .await?;
             if initial.candidates.is_empty() {
-                return Err(PolicyError::Failed(format!("{} returned no samples", self.inner.name())));
+                return Err(PolicyError::Failed(format!(
+                    "{} returned no samples",
+                    self.inner.name()
+                )));
             }
             Ok(self.augment(&initial.candidates, k))
         }
@@ -160,13 +190,25 @@ mod tests {
         fn name(&self) -> &str {
             "never"
         }
-        fn propose<'a>(&'a self, _: &'a Observation, _: usize, _: f32) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
+        fn propose<'a>(
+            &'a self,
+            _: &'a Observation,
+            _: usize,
+            _: f32,
+        ) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
             async { Err(PolicyError::Failed("unused".into())) }.boxed()
         }
     }
 
     fn aug(seed: u64) -> Augmented<Never> {
-        Augmented::new(Never, AugmentConfig { seed: Some(seed), ..Default::default() }).unwrap()
+        Augmented::new(
+            Never,
+            AugmentConfig {
+                seed: Some(seed),
+                ..Default::default()
+            },
+        )
+        .unwrap()
     }
 
     #[test]
@@ -190,9 +232,15 @@ mod tests {
         assert_eq!(p.candidates.len(), 16);
         assert_eq!(&p.candidates[..3], &initial[..]);
         for (i, c) in p.candidates.iter().enumerate().skip(3) {
-            assert_eq!(c.0[GRIPPER], 0.0, "majority of the initial samples is closed");
+            assert_eq!(
+                c.0[GRIPPER], 0.0,
+                "majority of the initial samples is closed"
+            );
             for d in 0..6 {
-                assert!(c.0[d] >= a.config.lower[d] && c.0[d] <= a.config.upper[d], "candidate {i} dim {d}");
+                assert!(
+                    c.0[d] >= a.config.lower[d] && c.0[d] <= a.config.upper[d],
+                    "candidate {i} dim {d}"
+                );
             }
             // dims 4 and 5 have zero variance: the draws keep the mean there.
             assert_eq!(c.0[4], 0.0);
@@ -220,6 +268,9 @@ mod tests {
     fn bad_bounds_are_refused() {
         let mut c = AugmentConfig::default();
         c.lower[2] = 1.0;
-        assert!(matches!(Augmented::new(Never, c), Err(AugmentConfigError::Bounds { dim: 2, .. })));
+        assert!(matches!(
+            Augmented::new(Never, c),
+            Err(AugmentConfigError::Bounds { dim: 2, .. })
+        ));
     }
 }

@@ -14,8 +14,9 @@ use std::net::SocketAddr;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use futures::future::{BoxFuture, Shared};
 use futures::FutureExt;
-use prometheus::{HistogramOpts, HistogramVec, IntCounterVec, Opts, Registry};
+use prometheus::{HistogramOpts, HistogramVec, IntCounter, IntCounterVec, Opts, Registry};
 use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
@@ -62,6 +63,22 @@ pub struct Config {
     pub arrival_grace_ms: u64,
     /// Time allowed to fetch an observation from the coordinator's store, in ms.
     pub fetch_timeout_ms: u64,
+    /// Start sampling the moment an observation arrives, with this `k` and temperature,
+    /// instead of when the coordinator asks. The coordinator's request then finds the
+    /// proposal under way, which takes the observation's trip to the coordinator and one hop
+    /// off every step. A request with another `k` or temperature is sampled afresh (and the
+    /// speculative work is wasted), so set these to the coordinator's, and enable it only on a
+    /// sampler that serves its robots alone: with several samplers, each would sample every
+    /// observation.
+    pub speculate: Option<Speculate>,
+}
+
+/// The request a sampler anticipates for every observation.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Speculate {
+    pub k: u32,
+    pub temperature: f32,
 }
 
 impl Default for Config {
@@ -76,6 +93,7 @@ impl Default for Config {
             cache_steps: 4,
             arrival_grace_ms: 50,
             fetch_timeout_ms: 500,
+            speculate: None,
         }
     }
 }
@@ -96,15 +114,31 @@ pub enum SamplerError {
 /// Builds the policy the configuration describes.
 pub fn build_policy(config: &Config) -> Result<Arc<dyn Policy>, SamplerError> {
     let backend = match &config.policy {
-        PolicyConfig::Openvla(c) => openvla::OpenVla::new(c.clone()).map_err(|e| SamplerError::Config(e.to_string()))?,
+        PolicyConfig::Openvla(c) => {
+            openvla::OpenVla::new(c.clone()).map_err(|e| SamplerError::Config(e.to_string()))?
+        }
     };
     Ok(match &config.augmentation {
-        Some(a) => Arc::new(augment::Augmented::new(backend, a.clone()).map_err(|e| SamplerError::Config(e.to_string()))?),
+        Some(a) => Arc::new(
+            augment::Augmented::new(backend, a.clone())
+                .map_err(|e| SamplerError::Config(e.to_string()))?,
+        ),
         None => Arc::new(backend),
     })
 }
 
+/// What the sampler keeps per observation: the observation and, when speculating, the
+/// proposal under way for the anticipated request.
+struct Prepared {
+    obs: Arc<Observation>,
+    speculative: Option<(
+        Speculate,
+        Shared<BoxFuture<'static, Result<Proposal, String>>>,
+    )>,
+}
+
 struct Metrics {
+    speculative: IntCounter,
     requests: IntCounterVec,
     duration: HistogramVec,
     rejected: IntCounterVec,
@@ -113,34 +147,73 @@ struct Metrics {
 impl Metrics {
     fn new(registry: &Registry) -> Self {
         let requests = IntCounterVec::new(
-            Opts::new("verispace_sampler_requests_total", "Sample requests by outcome (ok, rejected, unavailable, policy_error)."),
+            Opts::new(
+                "verispace_sampler_requests_total",
+                "Sample requests by outcome (ok, rejected, unavailable, policy_error).",
+            ),
             &["outcome"],
         )
         .expect("metric");
         let duration = HistogramVec::new(
-            HistogramOpts::new("verispace_sampler_duration_seconds", "Time to answer a sample request, by stage (wait, policy).")
-                .buckets(telemetry::LATENCY_BUCKETS.to_vec()),
+            HistogramOpts::new(
+                "verispace_sampler_duration_seconds",
+                "Time to answer a sample request, by stage (wait, policy).",
+            )
+            .buckets(telemetry::LATENCY_BUCKETS.to_vec()),
             &["stage"],
         )
         .expect("metric");
         let rejected = IntCounterVec::new(
-            Opts::new("verispace_rejected_inputs_total", "Inputs refused at this process's boundary, by reason."),
+            Opts::new(
+                "verispace_rejected_inputs_total",
+                "Inputs refused at this process's boundary, by reason.",
+            ),
             &["reason"],
         )
         .expect("metric");
-        registry.register(Box::new(requests.clone())).expect("register");
-        registry.register(Box::new(duration.clone())).expect("register");
-        registry.register(Box::new(rejected.clone())).expect("register");
+        registry
+            .register(Box::new(requests.clone()))
+            .expect("register");
+        registry
+            .register(Box::new(duration.clone()))
+            .expect("register");
+        registry
+            .register(Box::new(rejected.clone()))
+            .expect("register");
         for reason in verispace_common::InputError::REASONS {
             rejected.with_label_values(&[reason]);
         }
-        Metrics { requests, duration, rejected }
+        let speculative = IntCounter::new(
+            "verispace_sampler_speculative_hits_total",
+            "Requests answered by a proposal started when the observation arrived.",
+        )
+        .expect("metric");
+        registry
+            .register(Box::new(speculative.clone()))
+            .expect("register");
+        Metrics {
+            speculative,
+            requests,
+            duration,
+            rejected,
+        }
     }
 }
 
 /// Runs a sampler serving `policy` until `shutdown` is cancelled.
-pub async fn run(config: Config, policy: Arc<dyn Policy>, shutdown: CancellationToken) -> Result<(), SamplerError> {
-    validate::check_id("id", &config.id, &config.limits).map_err(|e| SamplerError::Config(e.to_string()))?;
+pub async fn run(
+    config: Config,
+    policy: Arc<dyn Policy>,
+    shutdown: CancellationToken,
+) -> Result<(), SamplerError> {
+    validate::check_id("id", &config.id, &config.limits)
+        .map_err(|e| SamplerError::Config(e.to_string()))?;
+    if let Some(s) = &config.speculate {
+        validate::check_k(s.k, &config.limits)
+            .map_err(|e| SamplerError::Config(format!("speculate: {e}")))?;
+        validate::check_temperature(s.temperature, &config.limits)
+            .map_err(|e| SamplerError::Config(format!("speculate: {e}")))?;
+    }
     let registry = Registry::new();
     let metrics = Arc::new(Metrics::new(&registry));
     let ready = Arc::new(std::sync::atomic::AtomicBool::new(false));
@@ -154,25 +227,49 @@ pub async fn run(config: Config, policy: Arc<dyn Policy>, shutdown: Cancellation
     .await?;
 
     let session = config.zenoh.open().await?;
-    let cache: Arc<ObservationCache<Observation>> = ObservationCache::new(
-        config.cache_steps,
-        config.limits.clone(),
-        Arc::new(|obs: Arc<Observation>| async move { Ok(obs) }.boxed()),
-    );
+    let prepare = {
+        let (policy, speculate) = (policy.clone(), config.speculate);
+        Arc::new(move |obs: Arc<Observation>| {
+            let speculative = speculate.map(|s| {
+                let (policy, obs) = (policy.clone(), obs.clone());
+                let work = tokio::spawn(async move {
+                    policy
+                        .propose(&obs, s.k as usize, s.temperature)
+                        .await
+                        .map_err(|e| e.to_string())
+                });
+                let shared = async move { work.await.map_err(|e| e.to_string()).and_then(|r| r) }
+                    .boxed()
+                    .shared();
+                (s, shared)
+            });
+            async move { Ok(Arc::new(Prepared { obs, speculative })) }.boxed()
+        })
+    };
+    let cache: Arc<ObservationCache<Prepared>> =
+        ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
     let feed = {
         let m = metrics.clone();
-        cache.clone().start_feed(
-            &session,
-            move |robot, e| {
-                m.rejected.with_label_values(&[e.reason()]).inc();
-                tracing::warn!(robot, error = %e, "observation refused");
-            },
-            shutdown.clone(),
-        )
-        .await?
+        cache
+            .clone()
+            .start_feed(
+                &session,
+                move |robot, e| {
+                    m.rejected.with_label_values(&[e.reason()]).inc();
+                    tracing::warn!(robot, error = %e, "observation refused");
+                },
+                shutdown.clone(),
+            )
+            .await?
     };
-    let queryable = session.declare_queryable(keys::sampler(&config.id)).complete(true).await?;
-    let _token = session.liveliness().declare_token(keys::sampler_alive(&config.id)).await?;
+    let queryable = session
+        .declare_queryable(keys::sampler(&config.id))
+        .complete(true)
+        .await?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::sampler_alive(&config.id))
+        .await?;
     ready.store(true, std::sync::atomic::Ordering::Relaxed);
     tracing::info!(id = %config.id, policy = policy.name(), "sampler ready");
 
@@ -186,13 +283,29 @@ pub async fn run(config: Config, policy: Arc<dyn Policy>, shutdown: Cancellation
             _ = shutdown.cancelled() => break,
             q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
         };
-        let (policy, cache, session, metrics, config) =
-            (policy.clone(), cache.clone(), session.clone(), metrics.clone(), config.clone());
+        let (policy, cache, session, metrics, config) = (
+            policy.clone(),
+            cache.clone(),
+            session.clone(),
+            metrics.clone(),
+            config.clone(),
+        );
         tokio::spawn(async move {
-            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
-            let result = answer(&bytes, &config, &*policy, &cache, &session, patience, &metrics).await;
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
+            let result = answer(
+                &bytes, &config, &*policy, &cache, &session, patience, &metrics,
+            )
+            .await;
             let sent = match result {
-                Ok(reply) => query.reply(query.key_expr().clone(), internal::encode(&reply)).await,
+                Ok(reply) => {
+                    query
+                        .reply(query.key_expr().clone(), internal::encode(&reply))
+                        .express(true)
+                        .await
+                }
                 Err(err) => {
                     tracing::warn!(kind = %err.kind, message = %err.message, "sample request failed");
                     query.reply_err(internal::encode(&err)).await
@@ -214,7 +327,7 @@ async fn answer(
     bytes: &[u8],
     config: &Config,
     policy: &dyn Policy,
-    cache: &ObservationCache<Observation>,
+    cache: &ObservationCache<Prepared>,
     session: &zenoh::Session,
     patience: Patience,
     metrics: &Metrics,
@@ -222,11 +335,17 @@ async fn answer(
     let reject = |e: validate::InputError| {
         metrics.rejected.with_label_values(&[e.reason()]).inc();
         metrics.requests.with_label_values(&["rejected"]).inc();
-        ErrorReply { kind: e.reason().into(), message: e.to_string() }
+        ErrorReply {
+            kind: e.reason().into(),
+            message: e.to_string(),
+        }
     };
     validate::check_message_size("sample request", bytes.len(), &config.limits).map_err(reject)?;
-    let req: SampleRequest = internal::decode(bytes)
-        .map_err(|e| reject(validate::InputError::Malformed { message: e.to_string() }))?;
+    let req: SampleRequest = internal::decode(bytes).map_err(|e| {
+        reject(validate::InputError::Malformed {
+            message: e.to_string(),
+        })
+    })?;
     validate::check_id("robot", &req.robot, &config.limits).map_err(reject)?;
     validate::check_k(req.k, &config.limits).map_err(reject)?;
     validate::check_temperature(req.temperature, &config.limits).map_err(reject)?;
@@ -234,29 +353,68 @@ async fn answer(
     let span = tracing::info_span!("sample", robot = %req.robot, step = req.step, k = req.k);
     async move {
         let t0 = Instant::now();
-        let (obs, _fetched) = cache.obtain(session, &req.robot, req.step, patience).await.map_err(|e| {
-            metrics.requests.with_label_values(&["unavailable"]).inc();
-            ErrorReply { kind: "unavailable".into(), message: e.to_string() }
-        })?;
+        let (prepared, _fetched) = cache
+            .obtain(session, &req.robot, req.step, patience)
+            .await
+            .map_err(|e| {
+                metrics.requests.with_label_values(&["unavailable"]).inc();
+                ErrorReply {
+                    kind: "unavailable".into(),
+                    message: e.to_string(),
+                }
+            })?;
         let t1 = Instant::now();
-        metrics.duration.with_label_values(&["wait"]).observe((t1 - t0).as_secs_f64());
-        let proposal = policy.propose(&obs, req.k as usize, req.temperature).await.map_err(|e| {
+        metrics
+            .duration
+            .with_label_values(&["wait"])
+            .observe((t1 - t0).as_secs_f64());
+        let anticipated = prepared
+            .speculative
+            .as_ref()
+            .filter(|(s, _)| s.k == req.k && s.temperature == req.temperature)
+            .map(|(_, work)| work.clone());
+        let proposal = match anticipated {
+            Some(work) => {
+                metrics.speculative.inc();
+                work.await
+            }
+            None => policy
+                .propose(&prepared.obs, req.k as usize, req.temperature)
+                .await
+                .map_err(|e| e.to_string()),
+        }
+        .map_err(|e| {
             metrics.requests.with_label_values(&["policy_error"]).inc();
-            ErrorReply { kind: "policy".into(), message: e.to_string() }
+            ErrorReply {
+                kind: "policy".into(),
+                message: e,
+            }
         })?;
-        metrics.duration.with_label_values(&["policy"]).observe(t1.elapsed().as_secs_f64());
+        metrics
+            .duration
+            .with_label_values(&["policy"])
+            .observe(t1.elapsed().as_secs_f64());
         let mut candidates = proposal.candidates;
         candidates.truncate(req.k as usize);
         if let Some(i) = candidates.iter().position(|a| !a.is_finite()) {
             metrics.requests.with_label_values(&["policy_error"]).inc();
-            return Err(ErrorReply { kind: "policy".into(), message: format!("candidate {i} is not finite") });
+            return Err(ErrorReply {
+                kind: "policy".into(),
+                message: format!("candidate {i} is not finite"),
+            });
         }
         if candidates.is_empty() {
             metrics.requests.with_label_values(&["policy_error"]).inc();
-            return Err(ErrorReply { kind: "policy".into(), message: "the policy proposed no candidate".into() });
+            return Err(ErrorReply {
+                kind: "policy".into(),
+                message: "the policy proposed no candidate".into(),
+            });
         }
         metrics.requests.with_label_values(&["ok"]).inc();
-        Ok(SampleReply { candidates, skip_verification: proposal.skip_verification })
+        Ok(SampleReply {
+            candidates,
+            skip_verification: proposal.skip_verification,
+        })
     }
     .instrument(span)
     .await

@@ -57,14 +57,30 @@ impl OpenVla {
             .build()
             .map_err(|e| PolicyError::Failed(format!("building the HTTP client: {e}")))?;
         let act_url = format!("{}/act", config.url.trim_end_matches('/'));
-        Ok(OpenVla { config, act_url, http })
+        Ok(OpenVla {
+            config,
+            act_url,
+            http,
+        })
     }
 
     async fn act_once(&self, body: &serde_json::Value) -> Result<Action, PolicyError> {
-        let remote = |message: String| PolicyError::Remote { url: self.act_url.clone(), message };
-        let resp = self.http.post(&self.act_url).json(body).send().await.map_err(|e| remote(e.to_string()))?;
+        let remote = |message: String| PolicyError::Remote {
+            url: self.act_url.clone(),
+            message,
+        };
+        let resp = self
+            .http
+            .post(&self.act_url)
+            .json(body)
+            .send()
+            .await
+            .map_err(|e| remote(e.to_string()))?;
         let status = resp.status();
-        let value: serde_json::Value = resp.json().await.map_err(|e| remote(format!("HTTP {status}: {e}")))?;
+        let value: serde_json::Value = resp
+            .json()
+            .await
+            .map_err(|e| remote(format!("HTTP {status}: {e}")))?;
         if !status.is_success() {
             return Err(remote(format!("HTTP {status}: {value}")));
         }
@@ -88,30 +104,43 @@ pub fn parse_action(value: &serde_json::Value) -> Result<Action, PolicyError> {
         serde_json::Value::String(s) => return Err(bad(format!("server answered {s:?}"))),
         serde_json::Value::Array(items) => items
             .iter()
-            .map(|v| v.as_f64().map(|x| x as f32).ok_or_else(|| bad(format!("non-numeric element {v}"))))
+            .map(|v| {
+                v.as_f64()
+                    .map(|x| x as f32)
+                    .ok_or_else(|| bad(format!("non-numeric element {v}")))
+            })
             .collect::<Result<_, _>>()?,
         serde_json::Value::Object(map) if map.contains_key("__numpy__") => {
-            let data = map["__numpy__"].as_str().ok_or_else(|| bad("`__numpy__` is not a string".into()))?;
+            let data = map["__numpy__"]
+                .as_str()
+                .ok_or_else(|| bad("`__numpy__` is not a string".into()))?;
             let raw = base64::engine::general_purpose::STANDARD
                 .decode(data)
                 .map_err(|e| bad(format!("`__numpy__` is not base64: {e}")))?;
             match map.get("dtype").and_then(|d| d.as_str()) {
-                Some("<f4") | Some("float32") => {
-                    raw.chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect()
-                }
+                Some("<f4") | Some("float32") => raw
+                    .chunks_exact(4)
+                    .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                    .collect(),
                 Some("<f8") | Some("float64") => raw
                     .chunks_exact(8)
                     .map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32)
                     .collect(),
-                other => return Err(bad(format!("unsupported dtype {other:?}; expected <f4 or <f8"))),
+                other => {
+                    return Err(bad(format!(
+                        "unsupported dtype {other:?}; expected <f4 or <f8"
+                    )))
+                }
             }
         }
         other => return Err(bad(format!("expected an array, got {other}"))),
     };
-    let arr: [f32; ACTION_DIM] = values
-        .as_slice()
-        .try_into()
-        .map_err(|_| bad(format!("expected {ACTION_DIM} values, got {}", values.len())))?;
+    let arr: [f32; ACTION_DIM] = values.as_slice().try_into().map_err(|_| {
+        bad(format!(
+            "expected {ACTION_DIM} values, got {}",
+            values.len()
+        ))
+    })?;
     let action = Action(arr);
     if !action.is_finite() {
         return Err(bad(format!("non-finite action {arr:?}")));
@@ -146,7 +175,10 @@ impl Policy for OpenVla {
                 .collect()
                 .await;
             let candidates = results.into_iter().collect::<Result<Vec<_>, _>>()?;
-            Ok(Proposal { candidates, skip_verification: false })
+            Ok(Proposal {
+                candidates,
+                skip_verification: false,
+            })
         }
         .boxed()
     }
@@ -158,16 +190,24 @@ mod tests {
 
     #[test]
     fn parses_json_numpy_and_plain_actions() {
-        let raw: Vec<u8> = (0..7).flat_map(|i| (i as f32 * 0.5).to_le_bytes()).collect();
+        let raw: Vec<u8> = (0..7)
+            .flat_map(|i| (i as f32 * 0.5).to_le_bytes())
+            .collect();
         let v = serde_json::json!({
             "__numpy__": base64::engine::general_purpose::STANDARD.encode(&raw),
             "dtype": "<f4", "shape": [7]
         });
-        assert_eq!(parse_action(&v).unwrap().0, [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]);
+        assert_eq!(
+            parse_action(&v).unwrap().0,
+            [0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0]
+        );
         let plain = serde_json::json!([0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0]);
         assert_eq!(parse_action(&plain).unwrap().0[6], 1.0);
         assert!(parse_action(&serde_json::json!("error")).is_err());
-        assert!(parse_action(&serde_json::json!([1.0, 2.0])).unwrap_err().to_string().contains("expected 7"));
+        assert!(parse_action(&serde_json::json!([1.0, 2.0]))
+            .unwrap_err()
+            .to_string()
+            .contains("expected 7"));
     }
 
     #[test]

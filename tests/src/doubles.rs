@@ -3,11 +3,12 @@
 use std::net::SocketAddr;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use base64::Engine;
 use futures::future::BoxFuture;
 use futures::FutureExt;
+use verispace_cli::bench::instruments::precise_wait;
 use verispace_common::{Action, Observation};
 use verispace_sampler::{Policy, PolicyError, Proposal};
 use verispace_verifier::{Scored, Scorer, ScorerError};
@@ -21,19 +22,8 @@ pub fn target_for_step(step: u64) -> [f32; 3] {
 /// translation to [`target_for_step`].
 pub fn reference_score(step: u64, action: &Action) -> f32 {
     let t = target_for_step(step);
-    -((action.0[0] - t[0]).powi(2) + (action.0[1] - t[1]).powi(2) + (action.0[2] - t[2]).powi(2)).sqrt()
-}
-
-/// Waits `d` precisely: sleeps most of it and spins the rest, because a thread sleep alone
-/// overshoots by up to a scheduler tick.
-pub fn precise_wait(d: Duration) {
-    let end = Instant::now() + d;
-    if d > Duration::from_micros(300) {
-        std::thread::sleep(d - Duration::from_micros(200));
-    }
-    while Instant::now() < end {
-        std::hint::spin_loop();
-    }
+    -((action.0[0] - t[0]).powi(2) + (action.0[1] - t[1]).powi(2) + (action.0[2] - t[2]).powi(2))
+        .sqrt()
 }
 
 /// A scorer test double: [`reference_score`] after fixed costs.
@@ -52,14 +42,28 @@ impl Scorer for ReferenceScorer {
 
     fn score(&self, step: &u64, candidates: &[Action]) -> Result<Scored, ScorerError> {
         precise_wait(self.per_candidate_cost * candidates.len() as u32);
-        Ok(Scored { scores: candidates.iter().map(|a| reference_score(*step, a)).collect(), reasoning: None })
+        Ok(Scored {
+            scores: candidates
+                .iter()
+                .map(|a| reference_score(*step, a))
+                .collect(),
+            reasoning: None,
+        })
     }
 }
 
 /// The `i`-th of a step's scripted candidates: distinct for every `i` (dy grows with `i`).
 pub fn scripted_candidate(step: u64, i: usize) -> Action {
     let phase = ((step as f32) * 0.37 + (i as f32) * 0.618).fract();
-    Action([-0.02 + 0.04 * phase, 0.0005 * i as f32, -0.01 + 0.02 * (1.0 - phase), 0.0, 0.0, 0.0, 1.0])
+    Action([
+        -0.02 + 0.04 * phase,
+        0.0005 * i as f32,
+        -0.01 + 0.02 * (1.0 - phase),
+        0.0,
+        0.0,
+        0.0,
+        1.0,
+    ])
 }
 
 /// A policy test double: [`scripted_candidate`]s after a fixed cost.
@@ -72,11 +76,21 @@ impl Policy for ScriptedPolicy {
         "scripted-test-double"
     }
 
-    fn propose<'a>(&'a self, obs: &'a Observation, k: usize, _t: f32) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
+    fn propose<'a>(
+        &'a self,
+        obs: &'a Observation,
+        k: usize,
+        _t: f32,
+    ) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
         async move {
             let cost = self.cost;
-            tokio::task::spawn_blocking(move || precise_wait(cost)).await.map_err(|e| PolicyError::Failed(e.to_string()))?;
-            Ok(Proposal { candidates: (0..k).map(|i| scripted_candidate(obs.step, i)).collect(), skip_verification: false })
+            tokio::task::spawn_blocking(move || precise_wait(cost))
+                .await
+                .map_err(|e| PolicyError::Failed(e.to_string()))?;
+            Ok(Proposal {
+                candidates: (0..k).map(|i| scripted_candidate(obs.step, i)).collect(),
+                skip_verification: false,
+            })
         }
         .boxed()
     }
@@ -101,7 +115,15 @@ impl FakeOpenVla {
                     let n = counter.fetch_add(1, Ordering::SeqCst);
                     let reply = match check_openvla_request(&body) {
                         Ok(()) => {
-                            let a: Vec<f32> = vec![0.001 * (n % 13) as f32, -0.002 * (n % 5) as f32, 0.001, 0.0, 0.0, 0.01 * (n % 3) as f32, (n % 2) as f32];
+                            let a: Vec<f32> = vec![
+                                0.001 * (n % 13) as f32,
+                                -0.002 * (n % 5) as f32,
+                                0.001,
+                                0.0,
+                                0.0,
+                                0.01 * (n % 3) as f32,
+                                (n % 2) as f32,
+                            ];
                             let raw: Vec<u8> = a.iter().flat_map(|v| v.to_le_bytes()).collect();
                             serde_json::json!({
                                 "__numpy__": base64::engine::general_purpose::STANDARD.encode(raw),
@@ -115,7 +137,9 @@ impl FakeOpenVla {
                 }
             }),
         );
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind");
         let addr = listener.local_addr().expect("addr");
         tokio::spawn(async move { axum::serve(listener, app).await.expect("fake openvla") });
         FakeOpenVla { addr, requests }
@@ -125,7 +149,12 @@ impl FakeOpenVla {
 fn check_openvla_request(body: &[u8]) -> Result<(), String> {
     let v: serde_json::Value = serde_json::from_slice(body).map_err(|e| e.to_string())?;
     let image = &v["image"];
-    let shape: Vec<u64> = image["shape"].as_array().ok_or("no shape")?.iter().filter_map(|x| x.as_u64()).collect();
+    let shape: Vec<u64> = image["shape"]
+        .as_array()
+        .ok_or("no shape")?
+        .iter()
+        .filter_map(|x| x.as_u64())
+        .collect();
     if shape.len() != 3 || shape[2] != 3 {
         return Err(format!("bad shape {shape:?}"));
     }

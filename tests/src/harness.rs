@@ -1,205 +1,66 @@
 //! Running real VeriSpace processes on loopback, with every wait bounded.
 
-use std::fs::File;
-use std::net::{SocketAddr, TcpListener};
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
+use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection};
+use verispace_common::{keys, Camera, Depth, Intrinsics, Observation, RobotState};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
-use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection};
-use verispace_common::{keys, Camera, Depth, Intrinsics, Observation, RobotState};
 
-/// A loopback TCP port that was free a moment ago.
-pub fn free_port() -> u16 {
-    TcpListener::bind("127.0.0.1:0").expect("bind an ephemeral port").local_addr().expect("addr").port()
-}
+pub use verispace_cli::launch::{
+    free_http_addr, free_port, http_get, workspace_bin, Router, Spawned,
+};
 
-/// A free loopback address for a process's HTTP endpoints.
-pub fn free_http_addr() -> SocketAddr {
-    SocketAddr::from(([127, 0, 0, 1], free_port()))
-}
-
-/// A zenoh router inside the test process, on a free loopback port, with multicast scouting
-/// off. The test robot uses its session too.
-pub struct Router {
-    pub session: zenoh::Session,
-    pub endpoint: String,
-}
-
-impl Router {
-    pub async fn start() -> Router {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", r#""router""#).unwrap();
-        c.insert_json5("listen/endpoints", &serde_json::to_string(&[&endpoint]).unwrap()).unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-        let session = tokio::time::timeout(Duration::from_secs(10), zenoh::open(c))
-            .await
-            .expect("router start timed out")
-            .expect("router start");
-        Router { session, endpoint }
-    }
-
-    /// The `--set` overrides that join a spawned process to this router as a loopback peer.
-    pub fn overrides(&self) -> Vec<String> {
-        vec![
-            "--set".into(),
-            r#"zenoh.mode="peer""#.into(),
-            "--set".into(),
-            format!(r#"zenoh.connect=["{}"]"#, self.endpoint),
-            "--set".into(),
-            r#"zenoh.listen=["tcp/127.0.0.1:0"]"#.into(),
-            "--set".into(),
-            "zenoh.multicast_scouting=false".into(),
-        ]
-    }
-}
-
-/// The path of a workspace binary, next to the running test's `deps/` directory.
-pub fn workspace_bin(name: &str) -> PathBuf {
-    let exe = std::env::current_exe().expect("test executable");
-    let dir = exe.parent().and_then(Path::parent).expect("target profile directory");
-    let path = dir.join(name);
-    assert!(path.exists(), "{} is missing: build the workspace binaries first (cargo build --release --workspace)", path.display());
-    path
-}
-
-/// A spawned process; killed (SIGKILL) and reaped on drop, also when the test panics, and
-/// its log printed if the test is failing.
-pub struct Spawned {
-    pub name: String,
-    pub http: SocketAddr,
-    child: Option<Child>,
-    log: PathBuf,
-}
-
-impl Spawned {
-    /// Starts `bin` with `args`, logging to a file under the target directory.
-    pub fn start(name: &str, bin: &Path, args: &[String], http: SocketAddr) -> Spawned {
-        let dir = std::env::temp_dir().join("verispace-test-logs");
-        std::fs::create_dir_all(&dir).expect("log dir");
-        let log = dir.join(format!("{}-{}-{}.log", name, std::process::id(), http.port()));
-        let file = File::create(&log).expect("log file");
-        let child = Command::new(bin)
-            .args(args)
-            .env("RUST_LOG", std::env::var("VERISPACE_TEST_LOG").unwrap_or_else(|_| "info".into()))
-            .stdin(Stdio::null())
-            .stdout(file.try_clone().expect("log file"))
-            .stderr(file)
-            .spawn()
-            .unwrap_or_else(|e| panic!("spawning {}: {e}", bin.display()));
-        Spawned { name: name.into(), http, child: Some(child), log }
-    }
-
-    /// SIGKILL, as a crash would.
-    pub fn kill(&mut self) {
-        if let Some(mut c) = self.child.take() {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-
-    /// Sends SIGTERM and waits up to `timeout` for a clean exit; returns the exit code.
-    pub fn terminate(&mut self, timeout: Duration) -> Option<i32> {
-        let mut c = self.child.take()?;
-        unsafe {
-            libc::kill(c.id() as i32, libc::SIGTERM);
-        }
-        let end = Instant::now() + timeout;
-        while Instant::now() < end {
-            if let Ok(Some(status)) = c.try_wait() {
-                return status.code();
-            }
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = c.kill();
-        let _ = c.wait();
-        None
-    }
-
-    /// The process id while it runs.
-    pub fn pid(&self) -> Option<u32> {
-        self.child.as_ref().map(|c| c.id())
-    }
-
-    /// Whether the process is still running.
-    pub fn is_running(&mut self) -> bool {
-        matches!(self.child.as_mut().map(|c| c.try_wait()), Some(Ok(None)))
-    }
-
-    pub fn log_text(&self) -> String {
-        std::fs::read_to_string(&self.log).unwrap_or_default()
-    }
-}
-
-impl Drop for Spawned {
-    fn drop(&mut self) {
-        self.kill();
-        if std::thread::panicking() {
-            let text = self.log_text();
-            let tail: Vec<&str> = text.lines().rev().take(40).collect();
-            eprintln!("---- last lines of {} ({}) ----", self.name, self.log.display());
-            for l in tail.iter().rev() {
-                eprintln!("{l}");
-            }
-        }
-    }
-}
-
-/// GETs `path` from a process's HTTP endpoints; `None` if it does not answer in time.
-pub async fn http_get(addr: SocketAddr, path: &str) -> Option<(u16, String)> {
-    let client = reqwest::Client::builder().timeout(Duration::from_secs(2)).build().ok()?;
-    let resp = client.get(format!("http://{addr}{path}")).send().await.ok()?;
-    let status = resp.status().as_u16();
-    Some((status, resp.text().await.ok()?))
-}
-
-/// Polls `/ready` until it answers 200 or `timeout` passes.
+/// Waits for `/ready`, failing the test with the process's log otherwise.
 pub async fn wait_ready(p: &mut Spawned, timeout: Duration) {
-    let end = Instant::now() + timeout;
-    while Instant::now() < end {
-        if let Some((200, _)) = http_get(p.http, "/ready").await {
-            return;
-        }
-        assert!(p.is_running(), "{} exited during start-up:\n{}", p.name, p.log_text());
-        tokio::time::sleep(Duration::from_millis(50)).await;
+    if let Err(e) = verispace_cli::launch::wait_ready(p, timeout).await {
+        panic!("{e}");
     }
-    panic!("{} not ready after {timeout:?}:\n{}", p.name, p.log_text());
 }
 
 /// The value of the sample `name{labels}` in Prometheus text, if present.
 pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
-    text.lines().filter(|l| !l.starts_with('#')).find_map(|line| {
-        let (series, value) = line.rsplit_once(' ')?;
-        let (n, rest) = match series.find('{') {
-            Some(i) => (&series[..i], &series[i..]),
-            None => (series, ""),
-        };
-        if n != name {
-            return None;
-        }
-        let all = labels.iter().all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
-        if all {
-            value.parse().ok()
-        } else {
-            None
-        }
-    })
+    text.lines()
+        .filter(|l| !l.starts_with('#'))
+        .find_map(|line| {
+            let (series, value) = line.rsplit_once(' ')?;
+            let (n, rest) = match series.find('{') {
+                Some(i) => (&series[..i], &series[i..]),
+                None => (series, ""),
+            };
+            if n != name {
+                return None;
+            }
+            let all = labels
+                .iter()
+                .all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
+            if all {
+                value.parse().ok()
+            } else {
+                None
+            }
+        })
 }
 
 /// Scrapes `/metrics`.
 pub async fn scrape(p: &Spawned) -> String {
-    http_get(p.http, "/metrics").await.map(|(_, body)| body).unwrap_or_default()
+    http_get(p.http, "/metrics")
+        .await
+        .map(|(_, body)| body)
+        .unwrap_or_default()
 }
 
 /// A synthetic RGB-D observation of a flat table 0.6 m in front of the camera.
 pub fn test_observation(robot: &str, step: u64, width: u32, height: u32) -> Observation {
     let pixels = (width * height) as usize;
-    let rgb: Vec<u8> = (0..pixels * 3).map(|i| ((i * 7 + step as usize) % 251) as u8).collect();
-    let depth: Vec<f32> = (0..pixels).map(|i| 0.6 + 0.0001 * (i % 97) as f32).collect();
+    let rgb: Vec<u8> = (0..pixels * 3)
+        .map(|i| ((i * 7 + step as usize) % 251) as u8)
+        .collect();
+    let depth: Vec<f32> = (0..pixels)
+        .map(|i| 0.6 + 0.0001 * (i % 97) as f32)
+        .collect();
     Observation {
         v: protocol::PROTOCOL_VERSION,
         robot: robot.into(),
@@ -211,11 +72,22 @@ pub fn test_observation(robot: &str, step: u64, width: u32, height: u32) -> Obse
             height,
             rgb,
             depth: Depth::from_metres(&depth),
-            intrinsics: Intrinsics { fx: 200.0, fy: 200.0, cx: width as f32 / 2.0, cy: height as f32 / 2.0 },
-            extrinsics: [1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0],
+            intrinsics: Intrinsics {
+                fx: 200.0,
+                fy: 200.0,
+                cx: width as f32 / 2.0,
+                cy: height as f32 / 2.0,
+            },
+            extrinsics: [
+                1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0,
+            ],
         },
         wrist_camera: None,
-        state: RobotState { ee_position: [0.3, 0.0, 0.2], ee_orientation: [0.0, 0.0, 0.0, 1.0], gripper: 0.8 },
+        state: RobotState {
+            ee_position: [0.3, 0.0, 0.2],
+            ee_orientation: [0.0, 0.0, 0.0, 1.0],
+            gripper: 0.8,
+        },
     }
 }
 
@@ -234,8 +106,14 @@ impl TestRobot {
             id: id.into(),
             session: session.clone(),
             actions: session.declare_subscriber(keys::action(id)).await.unwrap(),
-            decisions: session.declare_subscriber(keys::decision(id)).await.unwrap(),
-            rejections: session.declare_subscriber(keys::rejected(id)).await.unwrap(),
+            decisions: session
+                .declare_subscriber(keys::decision(id))
+                .await
+                .unwrap(),
+            rejections: session
+                .declare_subscriber(keys::rejected(id))
+                .await
+                .unwrap(),
         }
     }
 
@@ -244,12 +122,24 @@ impl TestRobot {
     }
 
     pub async fn publish_raw(&self, bytes: Vec<u8>) {
-        self.session.put(keys::observation(&self.id), bytes).await.unwrap();
+        self.session
+            .put(keys::observation(&self.id), bytes)
+            .await
+            .unwrap();
     }
 
-    async fn next<T: serde::de::DeserializeOwned>(sub: &Subscriber<FifoChannelHandler<Sample>>, timeout: Duration) -> Option<T> {
-        let sample = tokio::time::timeout(timeout, sub.recv_async()).await.ok()?.ok()?;
-        Some(protocol::decode(&sample.payload().to_bytes(), &Default::default()).expect("fabric messages decode"))
+    async fn next<T: serde::de::DeserializeOwned>(
+        sub: &Subscriber<FifoChannelHandler<Sample>>,
+        timeout: Duration,
+    ) -> Option<T> {
+        let sample = tokio::time::timeout(timeout, sub.recv_async())
+            .await
+            .ok()?
+            .ok()?;
+        Some(
+            protocol::decode(&sample.payload().to_bytes(), &Default::default())
+                .expect("fabric messages decode"),
+        )
     }
 
     pub async fn next_action(&self, timeout: Duration) -> Option<ActionMsg> {
@@ -266,7 +156,11 @@ impl TestRobot {
 
     /// Publishes `obs` and returns its action and decision record, skipping messages about
     /// other steps.
-    pub async fn step(&self, obs: &Observation, timeout: Duration) -> Result<(ActionMsg, DecisionRecord), String> {
+    pub async fn step(
+        &self,
+        obs: &Observation,
+        timeout: Duration,
+    ) -> Result<(ActionMsg, DecisionRecord), String> {
         let end = tokio::time::Instant::now() + timeout;
         self.publish(obs).await;
         let action = loop {
@@ -274,7 +168,12 @@ impl TestRobot {
             match self.next_action(left).await {
                 Some(a) if a.step == obs.step => break a,
                 Some(_) => continue,
-                None => return Err(format!("no action for step {} within {timeout:?}", obs.step)),
+                None => {
+                    return Err(format!(
+                        "no action for step {} within {timeout:?}",
+                        obs.step
+                    ))
+                }
             }
         };
         let record = loop {
@@ -282,7 +181,12 @@ impl TestRobot {
             match self.next_decision(left).await {
                 Some(d) if d.step == obs.step && d.action.is_some() => break d,
                 Some(_) => continue,
-                None => return Err(format!("no decision record for step {} within {timeout:?}", obs.step)),
+                None => {
+                    return Err(format!(
+                        "no decision record for step {} within {timeout:?}",
+                        obs.step
+                    ))
+                }
             }
         };
         Ok((action, record))
@@ -317,7 +221,12 @@ pub const START_TIMEOUT: Duration = Duration::from_secs(30);
 
 impl Fabric {
     pub async fn new() -> Fabric {
-        Fabric { router: Router::start().await, coordinator: None, samplers: vec![], replicas: vec![] }
+        Fabric {
+            router: Router::start().await,
+            coordinator: None,
+            samplers: vec![],
+            replicas: vec![],
+        }
     }
 
     fn args(&self, http: SocketAddr, extra: &[String]) -> Vec<String> {
@@ -337,7 +246,12 @@ impl Fabric {
             extra.push(s.to_string());
         }
         let args = self.args(http, &extra);
-        self.coordinator = Some(Spawned::start("coordinator", &workspace_bin("verispace-coordinator"), &args, http));
+        self.coordinator = Some(Spawned::start(
+            "coordinator",
+            &workspace_bin("verispace-coordinator"),
+            &args,
+            http,
+        ));
     }
 
     /// Starts the sampler test double (the real sampler serving [`crate::doubles::ScriptedPolicy`]).
@@ -367,7 +281,11 @@ impl Fabric {
 
     /// Waits until the coordinator is ready (a sampler and a replica are live).
     pub async fn wait_coordinator(&mut self) {
-        wait_ready(self.coordinator.as_mut().expect("coordinator started"), START_TIMEOUT).await;
+        wait_ready(
+            self.coordinator.as_mut().expect("coordinator started"),
+            START_TIMEOUT,
+        )
+        .await;
     }
 
     pub fn coordinator(&self) -> &Spawned {
@@ -375,7 +293,13 @@ impl Fabric {
     }
 
     /// Polls the coordinator's metrics until `name` reaches `value` or `timeout` passes.
-    pub async fn wait_metric(&self, name: &str, labels: &[(&str, &str)], value: f64, timeout: Duration) -> f64 {
+    pub async fn wait_metric(
+        &self,
+        name: &str,
+        labels: &[(&str, &str)],
+        value: f64,
+        timeout: Duration,
+    ) -> f64 {
         let end = Instant::now() + timeout;
         let mut last = f64::NAN;
         while Instant::now() < end {

@@ -19,7 +19,10 @@ async fn error_reply(session: &zenoh::Session, key: String, payload: Vec<u8>) ->
         .timeout(Duration::from_secs(3))
         .await
         .unwrap();
-    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async()).await.unwrap().unwrap();
+    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async())
+        .await
+        .unwrap()
+        .unwrap();
     let err = reply.result().expect_err("an error reply");
     internal::decode(&err.payload().to_bytes()).expect("a typed error reply")
 }
@@ -35,17 +38,28 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     let mut fabric = Fabric::new().await;
     fabric.start_test_sampler("sampler-a", 1.0).await;
     fabric.start_test_replica("replica-0", 1.0, 0.2).await;
-    fabric.start_coordinator(&["k=8", "limits.max_message_bytes=1000000"]).await;
+    fabric
+        .start_coordinator(&["k=8", "limits.max_message_bytes=1000000"])
+        .await;
     fabric.wait_coordinator().await;
     let robot = TestRobot::new(&fabric.router.session, "arm-1").await;
     let step = robot.first_step(0, Duration::from_secs(20)).await;
 
-    let nan_at = |data: &mut Vec<u8>, i: usize, v: f32| data[i * 4..i * 4 + 4].copy_from_slice(&v.to_le_bytes());
+    let nan_at = |data: &mut Vec<u8>, i: usize, v: f32| {
+        data[i * 4..i * 4 + 4].copy_from_slice(&v.to_le_bytes())
+    };
     let cases: Vec<(&str, Vec<u8>, &str, &str)> = vec![
-        ("malformed bytes", vec![0xc1, 0x00, 0xff, 0x13], "malformed", ""),
+        (
+            "malformed bytes",
+            vec![0xc1, 0x00, 0xff, 0x13],
+            "malformed",
+            "",
+        ),
         (
             "depth smaller than the image",
-            verispace_common::protocol::encode(&with(step, |o| o.camera.depth = Depth::from_metres(&[0.5; 10]))),
+            verispace_common::protocol::encode(&with(step, |o| {
+                o.camera.depth = Depth::from_metres(&[0.5; 10])
+            })),
             "size_mismatch",
             "camera.depth.data",
         ),
@@ -57,19 +71,25 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
         ),
         (
             "NaN in depth",
-            verispace_common::protocol::encode(&with(step, |o| nan_at(&mut o.camera.depth.data, 17, f32::NAN))),
+            verispace_common::protocol::encode(&with(step, |o| {
+                nan_at(&mut o.camera.depth.data, 17, f32::NAN)
+            })),
             "non_finite",
             "camera.depth.data",
         ),
         (
             "Inf in depth",
-            verispace_common::protocol::encode(&with(step, |o| nan_at(&mut o.camera.depth.data, 3, f32::INFINITY))),
+            verispace_common::protocol::encode(&with(step, |o| {
+                nan_at(&mut o.camera.depth.data, 3, f32::INFINITY)
+            })),
             "non_finite",
             "camera.depth.data",
         ),
         (
             "Inf in intrinsics",
-            verispace_common::protocol::encode(&with(step, |o| o.camera.intrinsics.fx = f32::INFINITY)),
+            verispace_common::protocol::encode(&with(step, |o| {
+                o.camera.intrinsics.fx = f32::INFINITY
+            })),
             "non_finite",
             "camera.intrinsics",
         ),
@@ -100,59 +120,122 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     ];
     for (what, bytes, reason, field) in &cases {
         robot.publish_raw(bytes.clone()).await;
-        let r = robot.next_rejection(Duration::from_secs(3)).await.unwrap_or_else(|| panic!("no rejection for {what}"));
-        assert_eq!((r.reason.as_str(), r.field.as_str()), (*reason, *field), "{what}: {}", r.message);
+        let r = robot
+            .next_rejection(Duration::from_secs(3))
+            .await
+            .unwrap_or_else(|| panic!("no rejection for {what}"));
+        assert_eq!(
+            (r.reason.as_str(), r.field.as_str()),
+            (*reason, *field),
+            "{what}: {}",
+            r.message
+        );
         assert!(!r.message.is_empty());
         if *reason == "too_large" {
-            assert!(r.message.contains("1000000"), "the error names the limit: {}", r.message);
+            assert!(
+                r.message.contains("1000000"),
+                "the error names the limit: {}",
+                r.message
+            );
         } else if *reason != "malformed" {
             assert_eq!(r.step, Some(step), "{what}: the rejection names the step");
         }
     }
-    assert!(robot.next_action(Duration::from_millis(300)).await.is_none(), "no action for refused observations");
+    assert!(
+        robot
+            .next_action(Duration::from_millis(300))
+            .await
+            .is_none(),
+        "no action for refused observations"
+    );
 
     // Queriers get typed error replies: k = 0 and k over the limit, malformed requests.
     let session = &fabric.router.session;
     for (k, what) in [(0u32, "k = 0"), (65, "k over the limit")] {
-        let req = SampleRequest { robot: "arm-1".into(), step, k, temperature: 1.0 };
+        let req = SampleRequest {
+            robot: "arm-1".into(),
+            step,
+            k,
+            temperature: 1.0,
+        };
         let e = error_reply(session, keys::sampler("sampler-a"), internal::encode(&req)).await;
         assert_eq!(e.kind, "out_of_range", "{what}");
-        assert!(e.message.contains("`k`") && e.message.contains("[1, 64]"), "{what}: {}", e.message);
+        assert!(
+            e.message.contains("`k`") && e.message.contains("[1, 64]"),
+            "{what}: {}",
+            e.message
+        );
     }
-    let req = SampleRequest { robot: "arm-1".into(), step, k: 4, temperature: f32::NAN };
+    let req = SampleRequest {
+        robot: "arm-1".into(),
+        step,
+        k: 4,
+        temperature: f32::NAN,
+    };
     let e = error_reply(session, keys::sampler("sampler-a"), internal::encode(&req)).await;
-    assert!(e.kind == "non_finite" && e.message.contains("temperature"), "{e:?}");
+    assert!(
+        e.kind == "non_finite" && e.message.contains("temperature"),
+        "{e:?}"
+    );
     let e = error_reply(session, keys::sampler("sampler-a"), vec![1, 0, 0xff]).await;
     assert_eq!(e.kind, "malformed");
     let e = error_reply(session, keys::score("replica-0"), b"junk".to_vec()).await;
     assert_eq!(e.kind, "malformed");
-    let none = ScoreRequest { robot: "arm-1".into(), step, candidates: vec![] };
+    let none = ScoreRequest {
+        robot: "arm-1".into(),
+        step,
+        candidates: vec![],
+    };
     let e = error_reply(session, keys::score("replica-0"), internal::encode(&none)).await;
     assert_eq!(e.kind, "out_of_range");
     assert!(e.message.contains("candidates"));
     let nan = ScoreRequest {
         robot: "arm-1".into(),
         step,
-        candidates: vec![IndexedAction { index: 0, action: Action([f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]) }],
+        candidates: vec![IndexedAction {
+            index: 0,
+            action: Action([f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
+        }],
     };
     let e = error_reply(session, keys::score("replica-0"), internal::encode(&nan)).await;
     assert_eq!(e.kind, "non_finite");
     let unknown = ScoreRequest {
         robot: "never-seen".into(),
         step: 5,
-        candidates: vec![IndexedAction { index: 0, action: Action([0.0; 7]) }],
+        candidates: vec![IndexedAction {
+            index: 0,
+            action: Action([0.0; 7]),
+        }],
     };
-    let e = error_reply(session, keys::score("replica-0"), internal::encode(&unknown)).await;
+    let e = error_reply(
+        session,
+        keys::score("replica-0"),
+        internal::encode(&unknown),
+    )
+    .await;
     assert_eq!(e.kind, "unavailable", "an observation nobody has: {e:?}");
 
     // Everything is still up and the next good step is verified.
     assert!(fabric.coordinator.as_mut().unwrap().is_running());
     assert!(fabric.samplers[0].is_running() && fabric.replicas[0].is_running());
-    let (action, _) = robot.step(&test_observation("arm-1", step + 1, 64, 48), Duration::from_secs(5)).await.unwrap();
+    let (action, _) = robot
+        .step(
+            &test_observation("arm-1", step + 1, 64, 48),
+            Duration::from_secs(5),
+        )
+        .await
+        .unwrap();
     assert!(action.verified);
 
     let text = scrape(fabric.coordinator()).await;
-    let count = |reason: &str| metric(&text, "verispace_rejected_inputs_total", &[("reason", reason)]).unwrap();
+    let count = |reason: &str| {
+        metric(
+            &text,
+            "verispace_rejected_inputs_total",
+            &[("reason", reason)],
+        )
+        .unwrap()
+    };
     assert_eq!(count("malformed"), 1.0);
     assert_eq!(count("size_mismatch"), 2.0);
     assert_eq!(count("non_finite"), 4.0);
@@ -160,5 +243,13 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     assert_eq!(count("empty"), 1.0);
     assert_eq!(count("key_mismatch"), 1.0);
     let sampler_text = scrape(&fabric.samplers[0]).await;
-    assert!(metric(&sampler_text, "verispace_rejected_inputs_total", &[("reason", "out_of_range")]).unwrap() >= 2.0);
+    assert!(
+        metric(
+            &sampler_text,
+            "verispace_rejected_inputs_total",
+            &[("reason", "out_of_range")]
+        )
+        .unwrap()
+            >= 2.0
+    );
 }

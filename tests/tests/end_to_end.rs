@@ -16,11 +16,20 @@ async fn run_case(k: u32, replicas: usize) {
     let mut fabric = Fabric::new().await;
     fabric.start_test_sampler("sampler-a", 1.0).await;
     for r in 0..replicas {
-        fabric.start_test_replica(&format!("replica-{r}"), 1.0, 0.2).await;
+        fabric
+            .start_test_replica(&format!("replica-{r}"), 1.0, 0.2)
+            .await;
     }
     fabric.start_coordinator(&[&format!("k={k}")]).await;
     fabric.wait_coordinator().await;
-    fabric.wait_metric("verispace_live_replicas", &[], replicas as f64, Duration::from_secs(10)).await;
+    fabric
+        .wait_metric(
+            "verispace_live_replicas",
+            &[],
+            replicas as f64,
+            Duration::from_secs(10),
+        )
+        .await;
 
     let robot = TestRobot::new(&fabric.router.session, "arm-1").await;
     let first = robot.first_step(0, Duration::from_secs(20)).await;
@@ -29,16 +38,28 @@ async fn run_case(k: u32, replicas: usize) {
         let obs = test_observation("arm-1", step, 224, 224);
         let (action, record) = robot.step(&obs, Duration::from_secs(5)).await.unwrap();
         assert_eq!(record.candidates.len(), k as usize, "k = {k}");
-        assert!(!record.flags.fallback && !record.flags.degraded, "{record:?}");
+        assert!(
+            !record.flags.fallback && !record.flags.degraded,
+            "{record:?}"
+        );
         assert!(action.verified);
         for (i, c) in record.candidates.iter().enumerate() {
-            assert_eq!(*c, scripted_candidate(step, i).0, "candidate {i} travels unchanged");
+            assert_eq!(
+                *c,
+                scripted_candidate(step, i).0,
+                "candidate {i} travels unchanged"
+            );
             let expected = reference_score(step, &Action(*c));
             assert_eq!(record.scores[i], Some(expected), "score of candidate {i}");
             replicas_used.insert(record.scored_by[i].clone().expect("scored"));
         }
         let argmax = (0..k as usize)
-            .max_by(|&a, &b| record.scores[a].partial_cmp(&record.scores[b]).unwrap().then(b.cmp(&a)))
+            .max_by(|&a, &b| {
+                record.scores[a]
+                    .partial_cmp(&record.scores[b])
+                    .unwrap()
+                    .then(b.cmp(&a))
+            })
             .unwrap();
         assert_eq!(record.chosen, Some(argmax as u32));
         assert_eq!(action.action, record.candidates[argmax]);
@@ -46,11 +67,18 @@ async fn run_case(k: u32, replicas: usize) {
         assert!(record.timings.total_ms > 0.0 && record.timings.sample_ms > 0.0);
     }
     if k as usize >= replicas {
-        assert_eq!(replicas_used.len(), replicas, "the candidates are spread over every replica");
+        assert_eq!(
+            replicas_used.len(),
+            replicas,
+            "the candidates are spread over every replica"
+        );
     }
     let text = harness::scrape(fabric.coordinator()).await;
     let scored = harness::metric(&text, "verispace_candidates_scored_total", &[]).unwrap();
-    assert!(scored >= (k as u64 * STEPS) as f64, "candidates_scored_total = {scored}");
+    assert!(
+        scored >= (k as u64 * STEPS) as f64,
+        "candidates_scored_total = {scored}"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -88,13 +116,21 @@ async fn openvla_backend_with_augmentation() {
     for s in [
         format!(r#"http_addr="{http}""#),
         r#"id="openvla-sampler""#.to_string(),
-        format!(r#"policy={{backend="openvla",url="http://{}"}}"#, server.addr),
+        format!(
+            r#"policy={{backend="openvla",url="http://{}"}}"#,
+            server.addr
+        ),
         "augmentation={initial_samples=5,seed=11}".to_string(),
     ] {
         args.push("--set".into());
         args.push(s);
     }
-    let mut sampler = Spawned::start("openvla-sampler", &harness::workspace_bin("verispace-sampler"), &args, http);
+    let mut sampler = Spawned::start(
+        "openvla-sampler",
+        &harness::workspace_bin("verispace-sampler"),
+        &args,
+        http,
+    );
     harness::wait_ready(&mut sampler, harness::START_TIMEOUT).await;
     fabric.samplers.push(sampler);
     fabric.start_test_replica("replica-0", 1.0, 0.2).await;
@@ -108,8 +144,19 @@ async fn openvla_backend_with_augmentation() {
     let (action, record) = robot.step(&obs, Duration::from_secs(5)).await.unwrap();
     let after = server.requests.load(std::sync::atomic::Ordering::SeqCst);
     assert_eq!(after - before, 5, "five initial samples per step");
-    assert_eq!(record.candidates.len(), 16, "initial samples plus Gaussian draws fill k");
+    assert_eq!(
+        record.candidates.len(),
+        16,
+        "initial samples plus Gaussian draws fill k"
+    );
     assert!(action.verified);
-    let argmax = (0..16).max_by(|&a, &b| record.scores[a].partial_cmp(&record.scores[b]).unwrap().then(b.cmp(&a))).unwrap();
+    let argmax = (0..16)
+        .max_by(|&a, &b| {
+            record.scores[a]
+                .partial_cmp(&record.scores[b])
+                .unwrap()
+                .then(b.cmp(&a))
+        })
+        .unwrap();
     assert_eq!(record.chosen, Some(argmax as u32));
 }

@@ -94,8 +94,10 @@ struct Metrics {
 impl Metrics {
     fn new(registry: &Registry) -> Self {
         let hist = |name: &str, help: &str| {
-            let h = Histogram::with_opts(HistogramOpts::new(name, help).buckets(telemetry::LATENCY_BUCKETS.to_vec()))
-                .expect("metric");
+            let h = Histogram::with_opts(
+                HistogramOpts::new(name, help).buckets(telemetry::LATENCY_BUCKETS.to_vec()),
+            )
+            .expect("metric");
             registry.register(Box::new(h.clone())).expect("register");
             h
         };
@@ -115,13 +117,22 @@ impl Metrics {
                 "Score requests by outcome (ok, rejected, unavailable, model_error).",
                 "outcome",
             ),
-            scene: hist("verispace_verifier_scene_duration_seconds", "Time to encode one observation's scene."),
-            score: hist("verispace_verifier_score_duration_seconds", "Time to score one request's candidates."),
+            scene: hist(
+                "verispace_verifier_scene_duration_seconds",
+                "Time to encode one observation's scene.",
+            ),
+            score: hist(
+                "verispace_verifier_score_duration_seconds",
+                "Time to score one request's candidates.",
+            ),
             scene_wait: hist(
                 "verispace_verifier_scene_wait_seconds",
                 "Time a score request waited for its scene (zero when the scene was ready).",
             ),
-            candidates: counter("verispace_verifier_candidates_scored_total", "Candidates scored by this replica."),
+            candidates: counter(
+                "verispace_verifier_candidates_scored_total",
+                "Candidates scored by this replica.",
+            ),
             fetched: counter(
                 "verispace_verifier_observations_fetched_total",
                 "Observations fetched from the coordinator because their publication was missed.",
@@ -144,12 +155,17 @@ impl Metrics {
 
 /// Loads a scorer with `load` (on a blocking thread, while `/health` already answers), then
 /// serves it until `shutdown` is cancelled. `/ready` turns 200 once the scorer is loaded.
-pub async fn run<S, L>(config: Config, load: L, shutdown: CancellationToken) -> Result<(), ReplicaError>
+pub async fn run<S, L>(
+    config: Config,
+    load: L,
+    shutdown: CancellationToken,
+) -> Result<(), ReplicaError>
 where
     S: Scorer,
     L: FnOnce() -> Result<S, ScorerError> + Send + 'static,
 {
-    validate::check_id("id", &config.id, &config.limits).map_err(|e| ReplicaError::Config(e.to_string()))?;
+    validate::check_id("id", &config.id, &config.limits)
+        .map_err(|e| ReplicaError::Config(e.to_string()))?;
     let registry = Registry::new();
     let metrics = Arc::new(Metrics::new(&registry));
     let ready = Arc::new(AtomicBool::new(false));
@@ -188,21 +204,30 @@ where
             .boxed()
         })
     };
-    let cache: Arc<ObservationCache<S::Scene>> = ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
+    let cache: Arc<ObservationCache<S::Scene>> =
+        ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
     let feed = {
         let m = metrics.clone();
-        cache.clone().start_feed(
-            &session,
-            move |robot, e| {
-                m.rejected.with_label_values(&[e.reason()]).inc();
-                tracing::warn!(robot, error = %e, "observation refused");
-            },
-            shutdown.clone(),
-        )
-        .await?
+        cache
+            .clone()
+            .start_feed(
+                &session,
+                move |robot, e| {
+                    m.rejected.with_label_values(&[e.reason()]).inc();
+                    tracing::warn!(robot, error = %e, "observation refused");
+                },
+                shutdown.clone(),
+            )
+            .await?
     };
-    let queryable = session.declare_queryable(keys::score(&config.id)).complete(true).await?;
-    let _token = session.liveliness().declare_token(keys::replica_alive(&config.id)).await?;
+    let queryable = session
+        .declare_queryable(keys::score(&config.id))
+        .complete(true)
+        .await?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::replica_alive(&config.id))
+        .await?;
     ready.store(true, Ordering::Relaxed);
     tracing::info!(id = %config.id, "replica ready");
 
@@ -225,9 +250,17 @@ where
         };
         let ctx = ctx.clone();
         tokio::spawn(async move {
-            let bytes = query.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
             let sent = match ctx.answer(&bytes).await {
-                Ok(reply) => query.reply(query.key_expr().clone(), internal::encode(&reply)).await,
+                Ok(reply) => {
+                    query
+                        .reply(query.key_expr().clone(), internal::encode(&reply))
+                        .express(true)
+                        .await
+                }
                 Err(err) => {
                     tracing::warn!(kind = %err.kind, message = %err.message, "score request failed");
                     query.reply_err(internal::encode(&err)).await
@@ -259,14 +292,21 @@ impl<S: Scorer> Ctx<S> {
     fn reject(&self, e: InputError) -> ErrorReply {
         self.metrics.rejected.with_label_values(&[e.reason()]).inc();
         self.metrics.requests.with_label_values(&["rejected"]).inc();
-        ErrorReply { kind: e.reason().into(), message: e.to_string() }
+        ErrorReply {
+            kind: e.reason().into(),
+            message: e.to_string(),
+        }
     }
 
     async fn answer(&self, bytes: &[u8]) -> Result<ScoreReply, ErrorReply> {
         let limits = &self.config.limits;
-        validate::check_message_size("score request", bytes.len(), limits).map_err(|e| self.reject(e))?;
-        let req: ScoreRequest =
-            internal::decode(bytes).map_err(|e| self.reject(InputError::Malformed { message: e.to_string() }))?;
+        validate::check_message_size("score request", bytes.len(), limits)
+            .map_err(|e| self.reject(e))?;
+        let req: ScoreRequest = internal::decode(bytes).map_err(|e| {
+            self.reject(InputError::Malformed {
+                message: e.to_string(),
+            })
+        })?;
         validate::check_id("robot", &req.robot, limits).map_err(|e| self.reject(e))?;
         let n = req.candidates.len();
         if n == 0 || n > limits.max_k as usize {
@@ -277,16 +317,28 @@ impl<S: Scorer> Ctx<S> {
             }));
         }
         if let Some(i) = req.candidates.iter().position(|c| !c.action.is_finite()) {
-            return Err(self.reject(InputError::NonFinite { field: format!("candidates[{i}].action"), index: i }));
+            return Err(self.reject(InputError::NonFinite {
+                field: format!("candidates[{i}].action"),
+                index: i,
+            }));
         }
 
         let span = tracing::info_span!("score", robot = %req.robot, step = req.step, n);
         async move {
             let t0 = Instant::now();
-            let (scene, fetched) =
-                self.cache.obtain(&self.session, &req.robot, req.step, self.patience).await.map_err(|e| {
-                    self.metrics.requests.with_label_values(&["unavailable"]).inc();
-                    ErrorReply { kind: "unavailable".into(), message: e.to_string() }
+            let (scene, fetched) = self
+                .cache
+                .obtain(&self.session, &req.robot, req.step, self.patience)
+                .await
+                .map_err(|e| {
+                    self.metrics
+                        .requests
+                        .with_label_values(&["unavailable"])
+                        .inc();
+                    ErrorReply {
+                        kind: "unavailable".into(),
+                        message: e.to_string(),
+                    }
                 })?;
             if fetched {
                 self.metrics.fetched.inc();
@@ -295,11 +347,22 @@ impl<S: Scorer> Ctx<S> {
             self.metrics.scene_wait.observe(scene_wait.as_secs_f64());
 
             let model_error = |message: String| {
-                self.metrics.requests.with_label_values(&["model_error"]).inc();
-                ErrorReply { kind: "model".into(), message }
+                self.metrics
+                    .requests
+                    .with_label_values(&["model_error"])
+                    .inc();
+                ErrorReply {
+                    kind: "model".into(),
+                    message,
+                }
             };
             let actions: Vec<Action> = req.candidates.iter().map(|c| c.action).collect();
-            let permit = self.compute.clone().acquire_owned().await.map_err(|e| model_error(e.to_string()))?;
+            let permit = self
+                .compute
+                .clone()
+                .acquire_owned()
+                .await
+                .map_err(|e| model_error(e.to_string()))?;
             let t1 = Instant::now();
             let scorer = self.scorer.clone();
             let scored = tokio::task::spawn_blocking(move || {
@@ -311,10 +374,15 @@ impl<S: Scorer> Ctx<S> {
             .map_err(|e| model_error(e.to_string()))?;
             let score_time = t1.elapsed();
             if scored.scores.len() != n {
-                return Err(model_error(format!("the model returned {} scores for {n} candidates", scored.scores.len())));
+                return Err(model_error(format!(
+                    "the model returned {} scores for {n} candidates",
+                    scored.scores.len()
+                )));
             }
             if let Some(i) = scored.scores.iter().position(|s| !s.is_finite()) {
-                return Err(model_error(format!("the model returned a non-finite score for candidate {i}")));
+                return Err(model_error(format!(
+                    "the model returned a non-finite score for candidate {i}"
+                )));
             }
             self.metrics.score.observe(score_time.as_secs_f64());
             self.metrics.candidates.inc_by(n as u64);

@@ -1,7 +1,6 @@
 //! `verispace-verifier`: one verifier replica.
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_verifier::Config;
 
@@ -22,7 +21,9 @@ async fn main() -> anyhow::Result<()> {
         print!("{}", config::to_toml(&config));
         return Ok(());
     }
-    let _ = CancellationToken::new();
+    // The replica serves a model through `verispace_verifier::run`; until the VeriSpace model
+    // is part of this crate there is nothing to serve, and refusing to start is the honest
+    // answer: a replica must never answer with invented scores.
     anyhow::bail!(
         "this build of verispace-verifier contains no verifier model, so it has nothing to serve; \
          it never answers with invented scores"

@@ -22,7 +22,9 @@ async fn main() -> anyhow::Result<()> {
     verispace_common::telemetry::init_tracing();
     let cli = Cli::parse();
     let config: verispace_sampler::Config = config::load(&cli.config, "VERISPACE_SAMPLER_")?;
-    let policy = Arc::new(ScriptedPolicy { cost: Duration::from_secs_f64(cli.cost_ms / 1e3) });
+    let policy = Arc::new(ScriptedPolicy {
+        cost: Duration::from_secs_f64(cli.cost_ms / 1e3),
+    });
     let shutdown = CancellationToken::new();
     let trigger = shutdown.clone();
     tokio::spawn(async move {

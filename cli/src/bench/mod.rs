@@ -1,0 +1,5 @@
+//! Benchmarks of the real processes. Each prints one JSON object per configuration with
+//! `--json`, or a table.
+
+pub mod fabric;
+pub mod instruments;

@@ -1,0 +1,9 @@
+//! The `verispace` command's subcommands, as a library so tests can drive them.
+//!
+//! - [`router`]: a zenoh router for deployments without `zenohd`.
+//! - [`bench`]: benchmarks that run the real processes and print JSON.
+//! - [`launch`]: starting and supervising processes on one machine.
+
+pub mod bench;
+pub mod launch;
+pub mod router;

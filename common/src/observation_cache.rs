@@ -232,7 +232,10 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
                 };
                 let bytes = sample.payload().to_bytes();
                 match protocol::decode_observation(&bytes, robot, &self.limits) {
-                    Ok(obs) => self.offer(obs),
+                    Ok(obs) => {
+                        tracing::debug!(robot, step = obs.step, "observation received");
+                        self.offer(obs)
+                    }
                     Err(e) => on_reject(robot, &e),
                 }
             }

@@ -420,6 +420,9 @@ async fn robot_worker(
             span.in_scope(|| tracing::error!(error = %e, "could not publish the action"));
         }
         let publish_time = t_pub.elapsed();
+        span.in_scope(
+            || tracing::debug!(chosen = ?record.chosen, flags = ?record.flags, "action published"),
+        );
         let total = arrival.arrived.elapsed();
         record.timings.publish_ms = ms(publish_time);
         record.timings.total_ms = ms(total);
@@ -460,6 +463,7 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     };
 
     let t0 = Instant::now();
+    tracing::debug!("step started");
     let sampled = sample(shared, obs, deadline).await;
     let sample_time = t0.elapsed();
     record.timings.sample_ms = ms(sample_time);
@@ -510,6 +514,7 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
             min_attempt: Duration::from_millis(config.min_attempt_ms),
         };
         let rotation = obs.step as usize;
+        tracing::debug!(k, replicas = replicas.len(), "candidates received");
         let v = dispatch::verify(
             &transport,
             &replicas,

@@ -352,6 +352,7 @@ async fn answer(
 
     let span = tracing::info_span!("sample", robot = %req.robot, step = req.step, k = req.k);
     async move {
+        tracing::debug!("request received");
         let t0 = Instant::now();
         let (prepared, _fetched) = cache
             .obtain(session, &req.robot, req.step, patience)
@@ -411,6 +412,7 @@ async fn answer(
             });
         }
         metrics.requests.with_label_values(&["ok"]).inc();
+        tracing::debug!(candidates = candidates.len(), "proposal ready");
         Ok(SampleReply {
             candidates,
             skip_verification: proposal.skip_verification,

@@ -325,6 +325,7 @@ impl<S: Scorer> Ctx<S> {
 
         let span = tracing::info_span!("score", robot = %req.robot, step = req.step, n);
         async move {
+            tracing::debug!("request received");
             let t0 = Instant::now();
             let (scene, fetched) = self
                 .cache
@@ -387,6 +388,7 @@ impl<S: Scorer> Ctx<S> {
             self.metrics.score.observe(score_time.as_secs_f64());
             self.metrics.candidates.inc_by(n as u64);
             self.metrics.requests.with_label_values(&["ok"]).inc();
+            tracing::debug!(score_ms = score_time.as_secs_f32() * 1e3, "scored");
             Ok(ScoreReply {
                 replica: self.config.id.clone(),
                 scores: scored.scores,

@@ -8,6 +8,7 @@
 //!
 //! The serving code is generic over a [`Scorer`] and knows nothing of layers.
 
+pub mod model;
 pub mod scorer;
 
 use std::net::SocketAddr;

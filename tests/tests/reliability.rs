@@ -271,3 +271,63 @@ async fn superseded_observations_are_dropped_and_reported() {
         Some(1.0)
     );
 }
+
+/// A replica that joins after an observation was published fetches it from the
+/// coordinator's store when asked to score it, instead of failing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn late_replica_fetches_a_missed_observation() {
+    use verispace_common::internal::{self, IndexedAction, ScoreReply, ScoreRequest};
+    use verispace_common::keys;
+    use verispace_tests::doubles::{reference_score, scripted_candidate};
+    use zenoh::query::{ConsolidationMode, QueryTarget};
+
+    let mut fabric = Fabric::new().await;
+    fabric.start_test_sampler("sampler-a", 1.0).await;
+    fabric.start_test_replica("replica-0", 1.0, 0.5).await;
+    fabric.start_coordinator(&["k=4"]).await;
+    fabric.wait_coordinator().await;
+    let robot = TestRobot::new(&fabric.router.session, "arm-1").await;
+    let step = robot.first_step(0, Duration::from_secs(20)).await;
+    let obs = test_observation("arm-1", step, 224, 224);
+    robot.step(&obs, Duration::from_secs(5)).await.unwrap();
+
+    // This replica was not running when the observation was published.
+    fabric.start_test_replica("replica-late", 1.0, 0.5).await;
+    let candidate = scripted_candidate(step, 2);
+    let request = ScoreRequest {
+        robot: "arm-1".into(),
+        step,
+        candidates: vec![IndexedAction {
+            index: 2,
+            action: candidate,
+        }],
+    };
+    let replies = fabric
+        .router
+        .session
+        .get(keys::score("replica-late"))
+        .payload(internal::encode(&request))
+        .target(QueryTarget::BestMatching)
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(3))
+        .await
+        .unwrap();
+    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async())
+        .await
+        .unwrap()
+        .unwrap();
+    let sample = reply.result().expect("a score, not an error");
+    let scored: ScoreReply = internal::decode(&sample.payload().to_bytes()).unwrap();
+    assert!(scored.fetched_observation);
+    assert_eq!(scored.scores, vec![reference_score(step, &candidate)]);
+    let text = scrape(&fabric.replicas[1]).await;
+    assert_eq!(
+        metric(&text, "verispace_verifier_observations_fetched_total", &[]),
+        Some(1.0)
+    );
+    let coord = scrape(fabric.coordinator()).await;
+    assert_eq!(
+        metric(&coord, "verispace_store_observations_served_total", &[]),
+        Some(1.0)
+    );
+}

@@ -20,7 +20,10 @@ pub struct DepthRange {
 
 impl Default for DepthRange {
     fn default() -> Self {
-        DepthRange { min_m: 0.05, max_m: 5.0 }
+        DepthRange {
+            min_m: 0.05,
+            max_m: 5.0,
+        }
     }
 }
 
@@ -80,7 +83,13 @@ pub fn back_project(
             valid.push(false);
         }
     }
-    PointMap { width, height, points, depth, valid }
+    PointMap {
+        width,
+        height,
+        points,
+        depth,
+        valid,
+    }
 }
 
 /// One 3D point per cell of a vision encoder's patch grid.
@@ -101,7 +110,10 @@ pub struct PatchPoints {
 /// `[j * W / grid_w, (j + 1) * W / grid_w)` and the matching rows, so any source resolution
 /// maps onto the encoder's grid.
 pub fn patch_points(map: &PointMap, grid_w: usize, grid_h: usize) -> PatchPoints {
-    assert!(grid_w > 0 && grid_h > 0 && grid_w <= map.width && grid_h <= map.height, "patch grid");
+    assert!(
+        grid_w > 0 && grid_h > 0 && grid_w <= map.width && grid_h <= map.height,
+        "patch grid"
+    );
     let mut points = Vec::with_capacity(grid_w * grid_h);
     let mut valid = Vec::with_capacity(grid_w * grid_h);
     let mut cell: Vec<(f32, usize)> = Vec::new();
@@ -129,7 +141,12 @@ pub fn patch_points(map: &PointMap, grid_w: usize, grid_h: usize) -> PatchPoints
             }
         }
     }
-    PatchPoints { grid_w, grid_h, points, valid }
+    PatchPoints {
+        grid_w,
+        grid_h,
+        points,
+        valid,
+    }
 }
 
 fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
@@ -141,7 +158,9 @@ fn dist2(a: &[f32; 3], b: &[f32; 3]) -> f32 {
 /// Returns up to `n` distinct indices (fewer when there are fewer valid points).
 pub fn farthest_point_sampling(points: &[[f32; 3]], valid: &[bool], n: usize) -> Vec<usize> {
     let candidates: Vec<usize> = (0..points.len()).filter(|&i| valid[i]).collect();
-    let Some(&first) = candidates.first() else { return Vec::new() };
+    let Some(&first) = candidates.first() else {
+        return Vec::new();
+    };
     let n = n.min(candidates.len());
     let mut chosen = Vec::with_capacity(n);
     let mut nearest = vec![f32::INFINITY; points.len()];
@@ -210,16 +229,32 @@ pub fn voxel_groups(points: &[[f32; 3]], valid: &[bool], voxel: f32) -> Vec<Vec<
 mod tests {
     use super::*;
 
-    const IDENTITY: [f32; 16] = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0];
+    const IDENTITY: [f32; 16] = [
+        1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0,
+    ];
 
     #[test]
     fn back_projection_matches_hand_computed_points() {
         // 2x2 image, fx = fy = 2, principal point at the image centre (1, 1).
-        let k = Intrinsics { fx: 2.0, fy: 2.0, cx: 1.0, cy: 1.0 };
+        let k = Intrinsics {
+            fx: 2.0,
+            fy: 2.0,
+            cx: 1.0,
+            cy: 1.0,
+        };
         // Camera 0.5 m above the base origin looking straight down: x_b = x_c, y_b = -y_c,
         // z_b = 0.5 - z_c.
-        let t = [1.0, 0.0, 0.0, 0.1, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.5, 0.0, 0.0, 0.0, 1.0];
-        let map = back_project(&[0.4, 0.5, 0.0, f32::NAN], 2, 2, &k, &t, DepthRange::default());
+        let t = [
+            1.0, 0.0, 0.0, 0.1, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.5, 0.0, 0.0, 0.0, 1.0,
+        ];
+        let map = back_project(
+            &[0.4, 0.5, 0.0, f32::NAN],
+            2,
+            2,
+            &k,
+            &t,
+            DepthRange::default(),
+        );
         // Pixel (0, 0): centre (0.5, 0.5) -> x_c = (0.5 - 1) / 2 * 0.4 = -0.1, y_c = -0.1.
         let p = map.points[0];
         for (got, want) in p.iter().zip([0.1 - 0.1, 0.1, 0.5 - 0.4]) {
@@ -236,8 +271,23 @@ mod tests {
 
     #[test]
     fn masked_depth_never_yields_nan() {
-        let k = Intrinsics { fx: 100.0, fy: 100.0, cx: 2.0, cy: 2.0 };
-        let depth = [0.0, f32::NAN, f32::INFINITY, -1.0, 9.0, 0.01, 1.0, f32::NEG_INFINITY, 0.5];
+        let k = Intrinsics {
+            fx: 100.0,
+            fy: 100.0,
+            cx: 2.0,
+            cy: 2.0,
+        };
+        let depth = [
+            0.0,
+            f32::NAN,
+            f32::INFINITY,
+            -1.0,
+            9.0,
+            0.01,
+            1.0,
+            f32::NEG_INFINITY,
+            0.5,
+        ];
         let map = back_project(&depth, 3, 3, &k, &IDENTITY, DepthRange::default());
         assert!(map.points.iter().flatten().all(|v| v.is_finite()));
         assert_eq!(map.valid.iter().filter(|v| **v).count(), 2);
@@ -248,9 +298,21 @@ mod tests {
 
     #[test]
     fn patch_point_is_the_median_depth_pixel() {
-        let k = Intrinsics { fx: 1.0, fy: 1.0, cx: 0.0, cy: 0.0 };
+        let k = Intrinsics {
+            fx: 1.0,
+            fy: 1.0,
+            cx: 0.0,
+            cy: 0.0,
+        };
         // One 2x2 patch with depths 1, 3, 2 and one invalid pixel: the median is 2.
-        let map = back_project(&[1.0, 3.0, 2.0, 0.0], 2, 2, &k, &IDENTITY, DepthRange::default());
+        let map = back_project(
+            &[1.0, 3.0, 2.0, 0.0],
+            2,
+            2,
+            &k,
+            &IDENTITY,
+            DepthRange::default(),
+        );
         let patches = patch_points(&map, 1, 1);
         assert!(patches.valid[0]);
         assert_eq!(patches.points[0], map.points[2]);
@@ -260,10 +322,14 @@ mod tests {
     fn cloud(n: usize, seed: u64) -> Vec<[f32; 3]> {
         let mut s = seed;
         let mut next = || {
-            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
             ((s >> 40) as f32) / (1u64 << 24) as f32
         };
-        (0..n).map(|_| [next(), next(), (next() * 4.0).floor() / 4.0]).collect()
+        (0..n)
+            .map(|_| [next(), next(), (next() * 4.0).floor() / 4.0])
+            .collect()
     }
 
     #[test]
@@ -279,7 +345,10 @@ mod tests {
         while reference.len() < 32 {
             let mut best = (f32::NEG_INFINITY, usize::MAX);
             for i in (0..pts.len()).filter(|&i| valid[i] && !reference.contains(&i)) {
-                let d = reference.iter().map(|&j| dist2(&pts[i], &pts[j])).fold(f32::INFINITY, f32::min);
+                let d = reference
+                    .iter()
+                    .map(|&j| dist2(&pts[i], &pts[j]))
+                    .fold(f32::INFINITY, f32::min);
                 if d > best.0 {
                     best = (d, i);
                 }
@@ -308,8 +377,9 @@ mod tests {
         let r = 0.2;
         let uncapped = ball_query(&pts, &valid, &seeds, r, usize::MAX);
         for (s, got) in seeds.iter().zip(&uncapped) {
-            let mut expected: Vec<usize> =
-                (0..pts.len()).filter(|&i| valid[i] && dist2(&pts[i], &pts[*s]).sqrt() <= r).collect();
+            let mut expected: Vec<usize> = (0..pts.len())
+                .filter(|&i| valid[i] && dist2(&pts[i], &pts[*s]).sqrt() <= r)
+                .collect();
             let mut sorted = got.clone();
             sorted.sort();
             expected.sort();

@@ -1,0 +1,493 @@
+//! The dual-path 3D-injected scene encoding (the paper's D3SE) and the geometry-guided local
+//! aggregation (GLA), with the two aggregation ablations.
+//!
+//! Input: the vision encoder's patch tokens `X` (`[N, d]`) and one 3D point per patch
+//! ([`PatchPoints`], robot base frame). Output: geometry tokens `X_geo = Projection(P')`
+//! (`[N, D]`, in the decoder's width) and the aggregated visual tokens (`[S, d]`, still in the
+//! vision width; the multimodal projector maps them to `D`), where `P' = MLP(gamma(P))` and
+//! `X_vis = X + P'`. Only differentiable candle operations touch trainable weights; the index
+//! work (FPS, ball query, voxels) is done on plain arrays and enters as constant tensors.
+
+use candle_core::{Result, Tensor};
+use candle_nn::{linear, linear_no_bias, Linear, Module, VarBuilder};
+use serde::{Deserialize, Serialize};
+
+use super::geometry::{ball_query, farthest_point_sampling, voxel_groups, PatchPoints};
+
+/// How the spatially-enriched visual tokens are reduced to the tokens the decoder sees.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Aggregation {
+    /// FPS seeds, each summing its ball neighbourhood through the learned kernel `g` and
+    /// projection `W` (the paper's GLA).
+    Gla,
+    /// FPS seeds without aggregation (ablation).
+    Fps,
+    /// The mean of the tokens in each occupied voxel (ablation).
+    Voxel,
+}
+
+/// Hyper-parameters of the scene encoding.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SceneConfig {
+    /// Width of the vision tokens, and so of the geometry embedding `P'`.
+    pub vision_width: usize,
+    /// Width of the decoder's embeddings, the width of the geometry tokens.
+    pub decoder_width: usize,
+    /// Sinusoidal frequencies per coordinate; `gamma(P)` has `3 + 6 * pe_frequencies` values.
+    pub pe_frequencies: usize,
+    /// Wavelength of the lowest frequency, metres; the others halve it in turn.
+    pub pe_wavelength_m: f32,
+    /// Hidden width of the two-layer position-encoding MLP.
+    pub pe_hidden: usize,
+    /// Seed tokens kept by FPS (GLA and FPS-only).
+    pub seeds: usize,
+    /// Ball-query radius, metres.
+    pub radius_m: f32,
+    /// Most neighbours per seed (the nearest are kept).
+    pub max_neighbours: usize,
+    /// Hidden width of the spatial kernel `g`.
+    pub kernel_hidden: usize,
+    /// Voxel side for the voxel ablation, metres.
+    pub voxel_m: f32,
+    pub aggregation: Aggregation,
+    /// The 3D position encoding (`P'`, geometry tokens, `X + P'`); off is the `no-d3se`
+    /// ablation. Aggregation still uses the 3D points.
+    pub d3se: bool,
+}
+
+/// `gamma(P)`: the coordinates themselves, then `sin` and `cos` of each coordinate times
+/// `2 pi 2^f / wavelength` for `f` in `0..frequencies`. `[N, 3]` to `[N, 3 + 6F]`.
+pub fn sinusoidal(points: &Tensor, frequencies: usize, wavelength_m: f32) -> Result<Tensor> {
+    let n = points.dim(0)?;
+    let w: Vec<f32> = (0..frequencies)
+        .map(|f| 2.0 * std::f32::consts::PI * (1u32 << f) as f32 / wavelength_m)
+        .collect();
+    let w = Tensor::from_vec(w, (1, 1, frequencies), points.device())?;
+    let angles = points.unsqueeze(2)?.broadcast_mul(&w)?; // [N, 3, F]
+    let enc = Tensor::cat(&[angles.sin()?, angles.cos()?], 2)?.reshape((n, 6 * frequencies))?;
+    Tensor::cat(&[points.clone(), enc], 1)
+}
+
+/// `P' = MLP(gamma(P))`.
+pub struct PositionEncoding {
+    l1: Linear,
+    l2: Linear,
+    frequencies: usize,
+    wavelength_m: f32,
+}
+
+impl PositionEncoding {
+    pub fn new(cfg: &SceneConfig, vb: VarBuilder) -> Result<Self> {
+        let input = 3 + 6 * cfg.pe_frequencies;
+        Ok(PositionEncoding {
+            l1: linear(input, cfg.pe_hidden, vb.pp("fc1"))?,
+            l2: linear(cfg.pe_hidden, cfg.vision_width, vb.pp("fc2"))?,
+            frequencies: cfg.pe_frequencies,
+            wavelength_m: cfg.pe_wavelength_m,
+        })
+    }
+
+    pub fn forward(&self, points: &Tensor) -> Result<Tensor> {
+        let g = sinusoidal(points, self.frequencies, self.wavelength_m)?;
+        self.l2.forward(&self.l1.forward(&g)?.gelu()?)
+    }
+}
+
+/// The GLA weights: the kernel `g` (offset to per-channel weights) and the projection `W`.
+pub struct LocalAggregation {
+    g1: Linear,
+    g2: Linear,
+    w: Linear,
+}
+
+impl LocalAggregation {
+    pub fn new(cfg: &SceneConfig, vb: VarBuilder) -> Result<Self> {
+        Ok(LocalAggregation {
+            g1: linear(3, cfg.kernel_hidden, vb.pp("kernel.fc1"))?,
+            g2: linear(cfg.kernel_hidden, cfg.vision_width, vb.pp("kernel.fc2"))?,
+            w: linear_no_bias(cfg.vision_width, cfg.vision_width, vb.pp("proj"))?,
+        })
+    }
+
+    /// `x~_j = sum over i in N(j) of g(p_i - p_j) * W x_i`, with `g` giving one weight per
+    /// channel. `x_vis` is `[N, d]`; returns `[seeds, d]`.
+    pub fn forward(
+        &self,
+        x_vis: &Tensor,
+        patches: &PatchPoints,
+        seeds: &[usize],
+        cfg: &SceneConfig,
+    ) -> Result<Tensor> {
+        let dev = x_vis.device();
+        let (s, m) = (seeds.len(), cfg.max_neighbours.max(1));
+        let hoods = ball_query(&patches.points, &patches.valid, seeds, cfg.radius_m, m);
+        let mut index = Vec::with_capacity(s * m);
+        let mut mask = Vec::with_capacity(s * m);
+        let mut offsets = Vec::with_capacity(s * m * 3);
+        for (seed, hood) in seeds.iter().zip(&hoods) {
+            let p = patches.points[*seed];
+            for slot in 0..m {
+                // Padding slots repeat the seed and are masked out of the sum.
+                let (i, on) = match hood.get(slot) {
+                    Some(&i) => (i, 1.0f32),
+                    None => (*seed, 0.0),
+                };
+                index.push(i as u32);
+                mask.push(on);
+                offsets.extend((0..3).map(|a| (patches.points[i][a] - p[a]) * on));
+            }
+        }
+        let index = Tensor::from_vec(index, s * m, dev)?;
+        let mask = Tensor::from_vec(mask, (s, m, 1), dev)?;
+        let offsets = Tensor::from_vec(offsets, (s * m, 3), dev)?;
+        let wx = self
+            .w
+            .forward(x_vis)?
+            .index_select(&index, 0)?
+            .reshape((s, m, ()))?;
+        let g = self
+            .g2
+            .forward(&self.g1.forward(&offsets)?.gelu()?)?
+            .reshape((s, m, ()))?;
+        g.mul(&wx)?.broadcast_mul(&mask)?.sum(1)
+    }
+}
+
+/// The scene tokens of one observation.
+pub struct SceneTokens {
+    /// `X_geo`, `[N, decoder_width]`; absent without D3SE or without depth.
+    pub geometry: Option<Tensor>,
+    /// The aggregated spatially-enriched visual tokens, `[S, vision_width]`.
+    pub visual: Tensor,
+}
+
+/// D3SE plus aggregation.
+pub struct SceneEncoder {
+    cfg: SceneConfig,
+    pe: Option<PositionEncoding>,
+    geometry_projection: Option<Linear>,
+    gla: Option<LocalAggregation>,
+}
+
+impl SceneEncoder {
+    /// Builds the encoder; only the weights the configuration uses are created or loaded.
+    pub fn new(cfg: SceneConfig, vb: VarBuilder) -> Result<Self> {
+        let (pe, geometry_projection) = if cfg.d3se {
+            (
+                Some(PositionEncoding::new(&cfg, vb.pp("position_encoding"))?),
+                Some(linear(
+                    cfg.vision_width,
+                    cfg.decoder_width,
+                    vb.pp("geometry_projection"),
+                )?),
+            )
+        } else {
+            (None, None)
+        };
+        let gla = match cfg.aggregation {
+            Aggregation::Gla => Some(LocalAggregation::new(&cfg, vb.pp("aggregation"))?),
+            Aggregation::Fps | Aggregation::Voxel => None,
+        };
+        Ok(SceneEncoder {
+            cfg,
+            pe,
+            geometry_projection,
+            gla,
+        })
+    }
+
+    pub fn config(&self) -> &SceneConfig {
+        &self.cfg
+    }
+
+    /// Encodes the scene. `vision` is `[N, vision_width]`, one token per patch of `patches`;
+    /// without `patches` (the `no-depth` ablation) the visual tokens pass through unchanged.
+    pub fn forward(&self, vision: &Tensor, patches: Option<&PatchPoints>) -> Result<SceneTokens> {
+        let Some(patches) = patches else {
+            return Ok(SceneTokens {
+                geometry: None,
+                visual: vision.clone(),
+            });
+        };
+        let n = vision.dim(0)?;
+        assert_eq!(n, patches.points.len(), "one 3D point per vision token");
+        let dev = vision.device();
+        let mut x_vis = vision.clone();
+        let mut geometry = None;
+        if let (Some(pe), Some(proj)) = (&self.pe, &self.geometry_projection) {
+            let flat: Vec<f32> = patches.points.iter().flatten().copied().collect();
+            let points = Tensor::from_vec(flat, (n, 3), dev)?;
+            let valid: Vec<f32> = patches.valid.iter().map(|v| *v as u8 as f32).collect();
+            // Patches without depth get no geometry embedding rather than that of a point
+            // at the base origin.
+            let p_prime =
+                pe.forward(&points)?
+                    .broadcast_mul(&Tensor::from_vec(valid, (n, 1), dev)?)?;
+            x_vis = x_vis.add(&p_prime)?;
+            geometry = Some(proj.forward(&p_prime)?);
+        }
+        let visual = match self.cfg.aggregation {
+            Aggregation::Gla | Aggregation::Fps => {
+                let seeds = seeds(patches, self.cfg.seeds);
+                match &self.gla {
+                    Some(gla) => gla.forward(&x_vis, patches, &seeds, &self.cfg)?,
+                    None => x_vis.index_select(
+                        &Tensor::from_vec(
+                            seeds.iter().map(|&i| i as u32).collect(),
+                            seeds.len(),
+                            dev,
+                        )?,
+                        0,
+                    )?,
+                }
+            }
+            Aggregation::Voxel => voxel_mean(&x_vis, patches, self.cfg.voxel_m)?,
+        };
+        Ok(SceneTokens { geometry, visual })
+    }
+}
+
+/// FPS seeds over the valid patch points; a scene without any valid depth falls back to
+/// evenly spaced patches, so the token count stays fixed and nothing is NaN.
+fn seeds(patches: &PatchPoints, n: usize) -> Vec<usize> {
+    let seeds = farthest_point_sampling(&patches.points, &patches.valid, n);
+    if !seeds.is_empty() {
+        return seeds;
+    }
+    let total = patches.points.len();
+    let n = n.min(total).max(1);
+    (0..n).map(|j| j * total / n).collect()
+}
+
+/// The mean token of each occupied voxel, as one averaging matrix product; a scene without
+/// valid depth yields one token, the mean of all.
+fn voxel_mean(x_vis: &Tensor, patches: &PatchPoints, voxel_m: f32) -> Result<Tensor> {
+    let n = x_vis.dim(0)?;
+    let mut groups = voxel_groups(&patches.points, &patches.valid, voxel_m);
+    if groups.is_empty() {
+        groups = vec![(0..n).collect()];
+    }
+    let mut a = vec![0f32; groups.len() * n];
+    for (g, members) in groups.iter().enumerate() {
+        for &i in members {
+            a[g * n + i] = 1.0 / members.len() as f32;
+        }
+    }
+    Tensor::from_vec(a, (groups.len(), n), x_vis.device())?
+        .to_dtype(x_vis.dtype())?
+        .matmul(x_vis)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+    use candle_nn::VarMap;
+
+    fn cfg(aggregation: Aggregation, d3se: bool) -> SceneConfig {
+        SceneConfig {
+            vision_width: 16,
+            decoder_width: 24,
+            pe_frequencies: 4,
+            pe_wavelength_m: 2.0,
+            pe_hidden: 32,
+            seeds: 8,
+            radius_m: 0.15,
+            max_neighbours: 6,
+            kernel_hidden: 8,
+            voxel_m: 0.1,
+            aggregation,
+            d3se,
+        }
+    }
+
+    /// A 6x6 patch grid on a tilted plane, with two patches missing depth.
+    fn patches() -> PatchPoints {
+        let mut points = vec![];
+        let mut valid = vec![];
+        for i in 0..6 {
+            for j in 0..6 {
+                points.push([
+                    0.3 + 0.05 * j as f32,
+                    -0.15 + 0.05 * i as f32,
+                    0.02 * i as f32,
+                ]);
+                valid.push(!(i == 2 && (j == 3 || j == 4)));
+            }
+        }
+        for (p, v) in points.iter_mut().zip(&valid) {
+            if !v {
+                *p = [0.0; 3];
+            }
+        }
+        PatchPoints {
+            grid_w: 6,
+            grid_h: 6,
+            points,
+            valid,
+        }
+    }
+
+    fn vision(dev: &Device) -> Tensor {
+        Tensor::randn(0f32, 1.0, (36, 16), dev).unwrap()
+    }
+
+    #[test]
+    fn sinusoidal_encoding_has_the_documented_layout() {
+        let p = Tensor::new(&[[0.5f32, 0.0, 0.25]], &Device::Cpu).unwrap();
+        let g = sinusoidal(&p, 2, 1.0).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(g[0].len(), 3 + 12);
+        assert_eq!(&g[0][..3], &[0.5, 0.0, 0.25]);
+        // sin(2 pi * 0.5) for x at f = 0 is 0; cos(2 pi * 2 * 0.25) for z at f = 1 is -1.
+        assert!(g[0][3].abs() < 1e-5);
+        assert!((g[0][3 + 6 + 5] + 1.0).abs() < 1e-5, "{:?}", g[0]);
+    }
+
+    #[test]
+    fn every_variant_builds_and_yields_finite_tokens() {
+        let dev = Device::Cpu;
+        let x = vision(&dev);
+        let p = patches();
+        for (agg, d3se, expect_rows) in [
+            (Aggregation::Gla, true, Some(8)),
+            (Aggregation::Fps, true, Some(8)),
+            (Aggregation::Voxel, true, None),
+            (Aggregation::Gla, false, Some(8)),
+        ] {
+            let vm = VarMap::new();
+            let enc = SceneEncoder::new(
+                cfg(agg, d3se),
+                VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            )
+            .unwrap();
+            let t = enc.forward(&x, Some(&p)).unwrap();
+            let rows = t.visual.dim(0).unwrap();
+            if let Some(r) = expect_rows {
+                assert_eq!(rows, r, "{agg:?}");
+            }
+            assert_eq!(t.visual.dim(1).unwrap(), 16);
+            assert!(t
+                .visual
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+                .iter()
+                .all(|v| v.is_finite()));
+            assert_eq!(t.geometry.is_some(), d3se);
+            if let Some(g) = &t.geometry {
+                assert_eq!(g.dims(), &[36, 24]);
+            }
+        }
+        // no-depth: the tokens pass through.
+        let vm = VarMap::new();
+        let enc = SceneEncoder::new(
+            cfg(Aggregation::Gla, true),
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .unwrap();
+        let t = enc.forward(&x, None).unwrap();
+        assert_eq!(t.visual.dims(), &[36, 16]);
+        assert!(t.geometry.is_none());
+    }
+
+    #[test]
+    fn a_scene_without_depth_still_yields_finite_tokens() {
+        let dev = Device::Cpu;
+        let mut p = patches();
+        p.valid.iter_mut().for_each(|v| *v = false);
+        p.points.iter_mut().for_each(|q| *q = [0.0; 3]);
+        for agg in [Aggregation::Gla, Aggregation::Fps, Aggregation::Voxel] {
+            let vm = VarMap::new();
+            let enc = SceneEncoder::new(
+                cfg(agg, true),
+                VarBuilder::from_varmap(&vm, DType::F32, &dev),
+            )
+            .unwrap();
+            let t = enc.forward(&vision(&dev), Some(&p)).unwrap();
+            assert!(
+                t.visual
+                    .flatten_all()
+                    .unwrap()
+                    .to_vec1::<f32>()
+                    .unwrap()
+                    .iter()
+                    .all(|v| v.is_finite()),
+                "{agg:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn gradients_reach_the_position_encoding_projection_kernel_and_w() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = SceneEncoder::new(
+            cfg(Aggregation::Gla, true),
+            VarBuilder::from_varmap(&vm, DType::F32, &dev),
+        )
+        .unwrap();
+        let t = enc.forward(&vision(&dev), Some(&patches())).unwrap();
+        let loss = (t.visual.sqr().unwrap().sum_all().unwrap()
+            + t.geometry.unwrap().sqr().unwrap().sum_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let mut names: Vec<&String> = data.keys().collect();
+        names.sort();
+        assert_eq!(names.len(), 11, "{names:?}");
+        for (name, var) in data.iter() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            let norm = g
+                .sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: |grad|^2 = {norm}");
+        }
+    }
+
+    #[test]
+    fn gla_sums_exactly_the_ball_neighbourhood() {
+        // With W = identity and g = 1 (kernel weights 0, bias 1), each seed's token is the
+        // sum of its neighbours' tokens.
+        let dev = Device::Cpu;
+        let c = cfg(Aggregation::Gla, false);
+        let vm = VarMap::new();
+        let gla =
+            LocalAggregation::new(&c, VarBuilder::from_varmap(&vm, DType::F32, &dev)).unwrap();
+        {
+            let data = vm.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                let t = match name.as_str() {
+                    "proj.weight" => Tensor::eye(16, DType::F32, &dev).unwrap(),
+                    "kernel.fc2.bias" => Tensor::ones(16, DType::F32, &dev).unwrap(),
+                    _ => var.as_tensor().zeros_like().unwrap(),
+                };
+                var.set(&t).unwrap();
+            }
+        }
+        let p = patches();
+        let x = vision(&dev);
+        let seeds = [0usize, 20, 35];
+        let out = gla
+            .forward(&x, &p, &seeds, &c)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let hoods = ball_query(&p.points, &p.valid, &seeds, c.radius_m, c.max_neighbours);
+        let xs = x.to_vec2::<f32>().unwrap();
+        for (j, hood) in hoods.iter().enumerate() {
+            for ch in 0..16 {
+                let want: f32 = hood.iter().map(|&i| xs[i][ch]).sum();
+                assert!((out[j][ch] - want).abs() < 1e-4, "seed {j} channel {ch}");
+            }
+        }
+    }
+}

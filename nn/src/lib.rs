@@ -1,0 +1,14 @@
+//! Neural building blocks that the base policy and the verifier share, written once.
+//!
+//! - [`action_tokenizer`]: OpenVLA's 7-D action tokenizer (q01/q99 normalisation, 256
+//!   uniform bins, the last 256 vocabulary ids).
+//! - [`lora`]: a linear layer with a frozen base and a trainable low-rank update.
+//! - [`decoder`]: a Llama-style decoder that takes input embeddings, returns the hidden state
+//!   and logits at every position, keeps a forkable KV cache, and carries LoRA adapters.
+//!
+//! Everything that trains uses only operations whose backward pass candle implements (the
+//! "slow" RMS norm, softmax and rotary embedding), so gradients reach every trainable tensor.
+
+pub mod action_tokenizer;
+pub mod decoder;
+pub mod lora;

@@ -5,6 +5,10 @@
 //!   and the point-set operations of geometry-guided aggregation (farthest point sampling,
 //!   ball query, voxel grouping).
 //! - [`scene`]: the dual-path 3D-injected scene encoding and geometry-guided aggregation.
+//! - [`prompt`]: the verification prompt template and the reasoning modes.
+//! - [`objective`]: the reward head, the Bradley-Terry loss and the reasoning cross-entropy.
 
 pub mod geometry;
+pub mod objective;
+pub mod prompt;
 pub mod scene;

@@ -1,0 +1,225 @@
+//! The verification prompt, after the paper's template (its appendix figure "Prompt template
+//! for candidate action scoring"), as segments the model fills with scene tokens, action
+//! tokens and, in `generate` mode, the reasoning it writes.
+//!
+//! In the paper's order the candidate action comes right after the instruction, so only the
+//! scene and the instruction are shared by the `k` candidates. [`Layout::SharedReasoning`]
+//! goes further: the candidate-independent reasoning (step 1, grounding; step 2, the spatial
+//! relations of the current and goal states) moves before the action, into the shared prefix,
+//! and only step 3 is written per candidate.
+
+use serde::{Deserialize, Serialize};
+
+/// How the spatially-grounded action reasoning (SGAR) takes part.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Reasoning {
+    /// Direct score: no reasoning prompt.
+    Off,
+    /// The step prompts are in the sequence; nothing is generated.
+    Prompted,
+    /// The model writes its chain of thought (greedy, up to a budget) before the score.
+    Generate,
+}
+
+/// Where the reasoning sits relative to the candidate action.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Layout {
+    /// The paper's order: action, then all three reasoning steps.
+    Paper,
+    /// Steps 1 and 2 before the action, in the shared prefix; step 3 after it.
+    SharedReasoning,
+}
+
+/// One piece of the token sequence.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Segment {
+    Text(String),
+    /// The scene tokens: geometry tokens, then the aggregated visual tokens.
+    Scene,
+    /// The candidate's seven action tokens.
+    Action,
+    /// Where the model's reasoning goes: generated in `generate` mode, the annotation when
+    /// training with the reasoning loss.
+    Reasoning,
+}
+
+/// The prompt for one instruction, split into the part every candidate shares and the part
+/// that follows the candidate's action tokens.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Prompt {
+    /// Scene, instruction and (with [`Layout::SharedReasoning`]) the shared reasoning; ends
+    /// right before the action tokens.
+    pub prefix: Vec<Segment>,
+    /// Starts with [`Segment::Action`]; ends at the score position.
+    pub candidate: Vec<Segment>,
+}
+
+const OBSERVATION: &str =
+    " shows the current observation from the robot's third-person camera.\n\n";
+const STEP_1: &str = "Step 1: Task-relevant object grounding.\n\nIdentify whether the target object for the task is visible in the scene and describe its approximate location.\n\n";
+const STEP_2: &str = "Step 2: Spatial reasoning and goal-progress assessment.\n\nUsing the image and depth information, describe the relative positional relationship between the task-related objects in the current state and the goal state.\n\n";
+const STEP_3: &str = "Step 3: Verification score estimation.\n\nBased on the above reasoning, evaluate the quality of the robot action. You should also consider the following factors: task success, spatial relationship between the objects and the robot, collision risk, human preferences, and contribution to task completion.\n\n";
+const EVALUATE: &str = "USER: Please evaluate the quality of the robot action.\n\nBefore evaluating the action, explicitly reason about the spatial situation and the contribution to task completion in the following steps:\n\n";
+const FINAL: &str = "\n\nUSER: Please output the final quality score the robot action.\n\nASSISTANT: The quality score of the robot action is";
+
+/// Builds the prompt for `instruction` (lower-cased and stripped of a final full stop, as it
+/// follows "attempting to").
+pub fn build(instruction: &str, reasoning: Reasoning, layout: Layout) -> Prompt {
+    let task = instruction.trim().trim_end_matches('.').to_lowercase();
+    let ask = format!(
+        "The robot manipulation arm is attempting to {task}. What action should the robot take to effectively accomplish the task?\n\nASSISTANT: The robot may take the action "
+    );
+    let mut prefix = vec![
+        Segment::Text("USER: ".into()),
+        Segment::Scene,
+        Segment::Text(OBSERVATION.into()),
+    ];
+    let mut candidate = vec![
+        Segment::Action,
+        Segment::Text(" in the next step.\n\n".into()),
+    ];
+    let steps_with_reasoning = |out: &mut Vec<Segment>, steps: &str| {
+        out.push(Segment::Text(format!("{EVALUATE}{steps}ASSISTANT:")));
+        if reasoning == Reasoning::Generate {
+            out.push(Segment::Reasoning);
+        }
+    };
+    match (reasoning, layout) {
+        (Reasoning::Off, _) => {
+            prefix.push(Segment::Text(ask));
+        }
+        (_, Layout::Paper) => {
+            prefix.push(Segment::Text(ask));
+            steps_with_reasoning(&mut candidate, &format!("{STEP_1}{STEP_2}{STEP_3}"));
+        }
+        (_, Layout::SharedReasoning) => {
+            // Steps 1 and 2 depend on the scene and the instruction only.
+            let mut shared = Vec::new();
+            steps_with_reasoning(&mut shared, &format!("{STEP_1}{STEP_2}"));
+            prefix.push(Segment::Text(format!(
+                "The robot manipulation arm is attempting to {task}.\n\n"
+            )));
+            prefix.extend(shared);
+            prefix.push(Segment::Text(
+                "\n\nUSER: What action should the robot take to effectively accomplish the task?\n\nASSISTANT: The robot may take the action ".into(),
+            ));
+            candidate.push(Segment::Text(format!("USER: {STEP_3}ASSISTANT:")));
+            if reasoning == Reasoning::Generate {
+                candidate.push(Segment::Reasoning);
+            }
+        }
+    }
+    candidate.push(Segment::Text(FINAL.into()));
+    merge_text(&mut prefix);
+    merge_text(&mut candidate);
+    Prompt { prefix, candidate }
+}
+
+fn merge_text(segments: &mut Vec<Segment>) {
+    let mut out: Vec<Segment> = Vec::with_capacity(segments.len());
+    for s in segments.drain(..) {
+        match (out.last_mut(), s) {
+            (Some(Segment::Text(a)), Segment::Text(b)) => a.push_str(&b),
+            (_, s) => out.push(s),
+        }
+    }
+    *segments = out;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn text(segments: &[Segment]) -> String {
+        segments
+            .iter()
+            .map(|s| match s {
+                Segment::Text(t) => t.clone(),
+                Segment::Scene => "<img>".into(),
+                Segment::Action => "<action_holder>".into(),
+                Segment::Reasoning => "<reasoning>".into(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_paper_layout_reproduces_the_template() {
+        let p = build("Put carrot on plate.", Reasoning::Prompted, Layout::Paper);
+        let whole = text(&p.prefix) + &text(&p.candidate);
+        let expected = "USER: <img> shows the current observation from the robot's third-person camera.\n\n\
+The robot manipulation arm is attempting to put carrot on plate. What action should the robot take to effectively accomplish the task?\n\n\
+ASSISTANT: The robot may take the action <action_holder> in the next step.\n\n\
+USER: Please evaluate the quality of the robot action.\n\n\
+Before evaluating the action, explicitly reason about the spatial situation and the contribution to task completion in the following steps:\n\n\
+Step 1: Task-relevant object grounding.\n\n\
+Identify whether the target object for the task is visible in the scene and describe its approximate location.\n\n\
+Step 2: Spatial reasoning and goal-progress assessment.\n\n\
+Using the image and depth information, describe the relative positional relationship between the task-related objects in the current state and the goal state.\n\n\
+Step 3: Verification score estimation.\n\n\
+Based on the above reasoning, evaluate the quality of the robot action. You should also consider the following factors: task success, spatial relationship between the objects and the robot, collision risk, human preferences, and contribution to task completion.\n\n\
+ASSISTANT:\n\n\
+USER: Please output the final quality score the robot action.\n\n\
+ASSISTANT: The quality score of the robot action is";
+        assert_eq!(whole, expected);
+        assert_eq!(
+            p.candidate[0],
+            Segment::Action,
+            "the prefix ends right before the action"
+        );
+        assert!(!p.prefix.contains(&Segment::Action));
+    }
+
+    #[test]
+    fn modes_and_layouts_place_reasoning_where_documented() {
+        let off = build(
+            "stack the green block on the yellow block",
+            Reasoning::Off,
+            Layout::Paper,
+        );
+        assert!(!text(&off.candidate).contains("Step"));
+        assert!(text(&off.candidate).ends_with("The quality score of the robot action is"));
+
+        let gen = build(
+            "put the spoon on the towel",
+            Reasoning::Generate,
+            Layout::Paper,
+        );
+        assert_eq!(
+            gen.candidate
+                .iter()
+                .filter(|s| **s == Segment::Reasoning)
+                .count(),
+            1
+        );
+        assert!(!gen.prefix.contains(&Segment::Reasoning));
+
+        let shared = build(
+            "put the spoon on the towel",
+            Reasoning::Generate,
+            Layout::SharedReasoning,
+        );
+        let (pre, cand) = (text(&shared.prefix), text(&shared.candidate));
+        assert!(pre.contains("Step 1") && pre.contains("Step 2") && !pre.contains("Step 3"));
+        assert!(cand.contains("Step 3") && !cand.contains("Step 1"));
+        assert_eq!(
+            shared
+                .prefix
+                .iter()
+                .filter(|s| **s == Segment::Reasoning)
+                .count(),
+            1,
+            "shared reasoning is generated once"
+        );
+        assert_eq!(
+            shared
+                .candidate
+                .iter()
+                .filter(|s| **s == Segment::Reasoning)
+                .count(),
+            1
+        );
+        assert_eq!(shared.candidate[0], Segment::Action);
+    }
+}

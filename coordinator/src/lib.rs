@@ -171,6 +171,7 @@ struct Shared {
     store: Mutex<HashMap<String, VecDeque<(u64, ZBytes)>>>,
     /// Round-robin position over samplers.
     next_sampler: AtomicUsize,
+    queriers: Arc<Queriers>,
 }
 
 /// Runs the coordinator until `shutdown` is cancelled.
@@ -179,15 +180,33 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
     let registry = Registry::new();
     let metrics = Arc::new(Metrics::new(&registry, config.fallback.label()));
     let session = config.zenoh.open().await?;
-    let on_join = {
-        let m = metrics.clone();
-        move |id: &str| m.replica_joined(id)
+    let queriers = Arc::new(Queriers::new(
+        session.clone(),
+        Duration::from_millis(config.step_deadline_ms),
+    ));
+    let on_replica = {
+        let (m, q) = (metrics.clone(), queriers.clone());
+        move |id: &str, joined: bool| {
+            if joined {
+                m.replica_joined(id)
+            } else {
+                q.forget(&keys::score(id))
+            }
+        }
+    };
+    let on_sampler = {
+        let q = queriers.clone();
+        move |id: &str, joined: bool| {
+            if !joined {
+                q.forget(&keys::sampler(id))
+            }
+        }
     };
     let replicas = LiveSet::track(
         &session,
         keys::ALL_REPLICAS_ALIVE,
         metrics.live_replicas.clone(),
-        on_join,
+        on_replica,
         shutdown.clone(),
     )
     .await?;
@@ -195,7 +214,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         &session,
         keys::ALL_SAMPLERS_ALIVE,
         metrics.live_samplers.clone(),
-        |_| {},
+        on_sampler,
         shutdown.clone(),
     )
     .await?;
@@ -221,6 +240,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         samplers,
         store: Mutex::new(HashMap::new()),
         next_sampler: AtomicUsize::new(0),
+        queriers,
     });
     let store_queryable = session
         .declare_queryable(keys::ALL_STORED_OBSERVATIONS)
@@ -502,7 +522,7 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
             record.note = Some("no live verifier replica".into());
         }
         let transport = ZenohTransport {
-            session: shared.session.clone(),
+            queriers: shared.queriers.clone(),
         };
         let live = {
             let set = shared.replicas.clone();
@@ -635,7 +655,7 @@ async fn sample(
         temperature: config.temperature,
     };
     let reply: SampleReply = query(
-        &shared.session,
+        &shared.queriers,
         keys::sampler(sampler),
         internal::encode(&request),
         timeout,
@@ -659,19 +679,19 @@ async fn sample(
 
 /// One get to one queryable, first reply only, decoded as `T`.
 async fn query<T: serde::de::DeserializeOwned>(
-    session: &zenoh::Session,
+    queriers: &Queriers,
     key: String,
     payload: Vec<u8>,
     timeout: Duration,
 ) -> Result<T, AttemptError> {
     let work = async {
-        let replies = session
+        let querier = queriers
             .get(key)
+            .await
+            .map_err(|e| AttemptError::Failed(e.to_string()))?;
+        let replies = querier
+            .get()
             .payload(payload)
-            .target(QueryTarget::BestMatching)
-            .consolidation(ConsolidationMode::None)
-            .express(true)
-            .timeout(timeout)
             .await
             .map_err(|e| AttemptError::Failed(e.to_string()))?;
         let reply = replies
@@ -704,8 +724,54 @@ async fn query<T: serde::de::DeserializeOwned>(
     }
 }
 
-struct ZenohTransport {
+/// Declared queriers, one per key, so a query does not resolve its routes anew each time.
+pub(crate) struct Queriers {
     session: zenoh::Session,
+    /// The longest any query may wait for zenoh's own timeout; attempts are cut shorter.
+    timeout: Duration,
+    declared: Mutex<HashMap<String, Arc<zenoh::query::Querier<'static>>>>,
+}
+
+impl Queriers {
+    fn new(session: zenoh::Session, timeout: Duration) -> Self {
+        Queriers {
+            session,
+            timeout,
+            declared: Default::default(),
+        }
+    }
+
+    async fn get(&self, key: String) -> zenoh::Result<Arc<zenoh::query::Querier<'static>>> {
+        if let Some(q) = self.declared.lock().expect("querier lock").get(&key) {
+            return Ok(q.clone());
+        }
+        // Declared outside the lock; if two steps race, the second declaration is dropped.
+        let querier = Arc::new(
+            self.session
+                .declare_querier(key.clone())
+                .target(QueryTarget::BestMatching)
+                .consolidation(ConsolidationMode::None)
+                .express(true)
+                .timeout(self.timeout)
+                .await?,
+        );
+        Ok(self
+            .declared
+            .lock()
+            .expect("querier lock")
+            .entry(key)
+            .or_insert(querier)
+            .clone())
+    }
+
+    /// Forgets the querier of a key whose queryable left.
+    fn forget(&self, key: &str) {
+        self.declared.lock().expect("querier lock").remove(key);
+    }
+}
+
+struct ZenohTransport {
+    queriers: Arc<Queriers>,
 }
 
 impl ScoreTransport for ZenohTransport {
@@ -715,9 +781,9 @@ impl ScoreTransport for ZenohTransport {
         request: ScoreRequest,
         timeout: Duration,
     ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
-        let session = self.session.clone();
+        let queriers = self.queriers.clone();
         let key = keys::score(replica);
-        async move { query::<ScoreReply>(&session, key, internal::encode(&request), timeout).await }
+        async move { query::<ScoreReply>(&queriers, key, internal::encode(&request), timeout).await }
             .boxed()
     }
 }

@@ -21,12 +21,13 @@ pub struct LiveSet {
 
 impl LiveSet {
     /// Subscribes to `pattern` (with history, so members that joined earlier are seen) and
-    /// keeps the set and `gauge` current until `shutdown`. `on_join` runs for every new member.
+    /// keeps the set and `gauge` current until `shutdown`. `on_change(id, joined)` runs for
+    /// every member that joins or leaves.
     pub async fn track(
         session: &zenoh::Session,
         pattern: &'static str,
         gauge: IntGauge,
-        on_join: impl Fn(&str) + Send + 'static,
+        on_change: impl Fn(&str, bool) + Send + 'static,
         shutdown: CancellationToken,
     ) -> Result<Self, zenoh::Error> {
         let ids = Arc::new(RwLock::new(BTreeSet::new()));
@@ -49,12 +50,13 @@ impl LiveSet {
                 match sample.kind() {
                     SampleKind::Put => {
                         if ids.insert(id.to_string()) {
-                            on_join(id);
+                            on_change(id, true);
                             tracing::info!(id, pattern, "joined");
                         }
                     }
                     SampleKind::Delete => {
                         if ids.remove(id) {
+                            on_change(id, false);
                             tracing::warn!(id, pattern, "left");
                         }
                     }

@@ -12,3 +12,4 @@
 pub mod action_tokenizer;
 pub mod decoder;
 pub mod lora;
+pub mod vision;

@@ -30,6 +30,15 @@ enum Command {
         #[arg(long)]
         listen: Vec<String>,
     },
+    /// Train the tiny configuration's tokenizer and write its tokenizer.json.
+    BuildTokenizer {
+        /// Where to write it.
+        #[arg(long, default_value = "models/tiny/tokenizer.json")]
+        out: PathBuf,
+        /// Byte-level BPE vocabulary size before the 256 action tokens.
+        #[arg(long, default_value_t = verispace_verifier::model::text::TINY_BPE_VOCAB)]
+        bpe_vocab: usize,
+    },
     /// Benchmarks that run the real processes.
     Bench {
         #[command(subcommand)]
@@ -147,6 +156,19 @@ async fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::BenchInstrument { which } => run_instrument(which).await,
+        Command::BuildTokenizer { out, bpe_vocab } => {
+            let tok = verispace_verifier::model::text::build_tiny_tokenizer(bpe_vocab)?;
+            if let Some(dir) = out.parent() {
+                std::fs::create_dir_all(dir)?;
+            }
+            std::fs::write(&out, tok.to_json()? + "\n")?;
+            println!(
+                "wrote {} ({} ids, the last 256 are action tokens)",
+                out.display(),
+                tok.vocab_size()
+            );
+            Ok(())
+        }
     }
 }
 

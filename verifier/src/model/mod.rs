@@ -7,8 +7,10 @@
 //! - [`scene`]: the dual-path 3D-injected scene encoding and geometry-guided aggregation.
 //! - [`prompt`]: the verification prompt template and the reasoning modes.
 //! - [`objective`]: the reward head, the Bradley-Terry loss and the reasoning cross-entropy.
+//! - [`text`]: the text tokenizer and the tiny configuration's own, trained here.
 
 pub mod geometry;
 pub mod objective;
 pub mod prompt;
 pub mod scene;
+pub mod text;

@@ -279,6 +279,20 @@ impl Fabric {
         self.replicas.push(p);
     }
 
+    /// Starts the product `verispace-verifier` binary with `--set` overrides (e.g. its
+    /// checkpoint).
+    pub async fn start_verifier(&mut self, id: &str, sets: &[String]) {
+        let http = free_http_addr();
+        let mut args = self.args(http, &["--set".into(), format!(r#"id="{id}""#)]);
+        for s in sets {
+            args.push("--set".into());
+            args.push(s.clone());
+        }
+        let mut p = Spawned::start(id, &workspace_bin("verispace-verifier"), &args, http);
+        wait_ready(&mut p, START_TIMEOUT).await;
+        self.replicas.push(p);
+    }
+
     /// Waits until the coordinator is ready (a sampler and a replica are live).
     pub async fn wait_coordinator(&mut self) {
         wait_ready(

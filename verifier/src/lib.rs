@@ -29,6 +29,37 @@ use verispace_common::{keys, telemetry, validate, Action, InputError, Limits, Ob
 
 pub use scorer::{Scored, Scorer, ScorerError};
 
+/// The device named by `Config::device`.
+pub fn device(name: &str) -> Result<candle_core::Device, ScorerError> {
+    match name {
+        "cpu" => Ok(candle_core::Device::Cpu),
+        cuda if cuda == "cuda" || cuda.starts_with("cuda:") => {
+            let ordinal = cuda
+                .strip_prefix("cuda:")
+                .map(|n| n.parse::<usize>())
+                .transpose();
+            let ordinal = ordinal
+                .map_err(|_| ScorerError::Load(format!("device {cuda:?}: expected cuda:N")))?;
+            candle_core::Device::new_cuda(ordinal.unwrap_or(0)).map_err(|e| {
+                ScorerError::Load(format!("device {cuda:?}: {e} (build with --features cuda)"))
+            })
+        }
+        other => Err(ScorerError::Load(format!(
+            "device {other:?}: expected cpu, cuda or cuda:N"
+        ))),
+    }
+}
+
+/// Loads the configured checkpoint onto the configured device.
+pub fn load_checkpoint(config: &Config) -> Result<model::verispace::VeriSpace, ScorerError> {
+    let dir = config
+        .checkpoint
+        .as_ref()
+        .ok_or_else(|| ScorerError::Load("no checkpoint configured (set `checkpoint`)".into()))?;
+    let device = device(&config.device)?;
+    model::checkpoint::load(dir, &device).map_err(|e| ScorerError::Load(e.to_string()))
+}
+
 /// The replica's configuration.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -50,6 +81,11 @@ pub struct Config {
     /// Model computations (scene encodings and scorings) run at once. One suits a GPU or a
     /// model that uses every core; raise it for light models on many cores.
     pub max_concurrent_compute: usize,
+    /// The checkpoint directory the `verispace-verifier` binary serves (`config.json`,
+    /// `model.safetensors`, `tokenizer.json`).
+    pub checkpoint: Option<std::path::PathBuf>,
+    /// `cpu`, or `cuda` / `cuda:N` in builds with the `cuda` feature.
+    pub device: String,
 }
 
 impl Default for Config {
@@ -63,6 +99,8 @@ impl Default for Config {
             arrival_grace_ms: 50,
             fetch_timeout_ms: 500,
             max_concurrent_compute: 1,
+            checkpoint: None,
+            device: "cpu".into(),
         }
     }
 }

@@ -1,6 +1,7 @@
 //! `verispace-verifier`: one verifier replica.
 
 use clap::Parser;
+use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_verifier::Config;
 
@@ -21,11 +22,19 @@ async fn main() -> anyhow::Result<()> {
         print!("{}", config::to_toml(&config));
         return Ok(());
     }
-    // The replica serves a model through `verispace_verifier::run`; until the VeriSpace model
-    // is part of this crate there is nothing to serve, and refusing to start is the honest
-    // answer: a replica must never answer with invented scores.
-    anyhow::bail!(
-        "this build of verispace-verifier contains no verifier model, so it has nothing to serve; \
-         it never answers with invented scores"
+    let shutdown = CancellationToken::new();
+    let trigger = shutdown.clone();
+    tokio::spawn(async move {
+        verispace_common::telemetry::shutdown_signal().await;
+        trigger.cancel();
+    });
+    // Loading runs while /health already answers; /ready turns 200 once the model is in.
+    let to_load = config.clone();
+    verispace_verifier::run(
+        config,
+        move || verispace_verifier::load_checkpoint(&to_load),
+        shutdown,
     )
+    .await?;
+    Ok(())
 }

@@ -38,3 +38,22 @@ pub trait Scorer: Send + Sync + 'static {
     /// Scores `candidates` against an encoded scene: one score each, in order.
     fn score(&self, scene: &Self::Scene, candidates: &[Action]) -> Result<Scored, ScorerError>;
 }
+
+/// The VeriSpace model as a replica serves it: the scene encoding is the shared prefix.
+impl Scorer for crate::model::verispace::VeriSpace {
+    type Scene = crate::model::verispace::Prefix;
+
+    fn encode_scene(&self, obs: &Observation) -> Result<Self::Scene, ScorerError> {
+        self.encode_prefix(obs)
+            .map_err(|e| ScorerError::Scene(e.to_string()))
+    }
+
+    fn score(&self, scene: &Self::Scene, candidates: &[Action]) -> Result<Scored, ScorerError> {
+        let out = crate::model::verispace::VeriSpace::score(self, scene, candidates)
+            .map_err(|e| ScorerError::Score(e.to_string()))?;
+        Ok(Scored {
+            scores: out.scores,
+            reasoning: out.reasoning,
+        })
+    }
+}

@@ -8,9 +8,13 @@
 //! - [`prompt`]: the verification prompt template and the reasoning modes.
 //! - [`objective`]: the reward head, the Bradley-Terry loss and the reasoning cross-entropy.
 //! - [`text`]: the text tokenizer and the tiny configuration's own, trained here.
+//! - [`verispace`]: the assembled model, with prefix-shared scoring of `k` candidates.
+//! - [`checkpoint`]: strict safetensors + JSON checkpoints.
 
+pub mod checkpoint;
 pub mod geometry;
 pub mod objective;
 pub mod prompt;
 pub mod scene;
 pub mod text;
+pub mod verispace;

@@ -1,0 +1,537 @@
+//! The VeriSpace verifier assembled: CLIP patch tokens and the back-projected depth go
+//! through the 3D scene encoding, the prompt is laid out around the scene tokens and the
+//! candidate's action tokens, a Llama-style decoder reads it, and the reward head scores the
+//! hidden state at the final "The quality score of the robot action is" position.
+//!
+//! Scoring is split the way serving needs it: [`VeriSpace::encode_prefix`] runs everything
+//! the candidates share (scene, instruction, and in the shared-reasoning layout the grounding
+//! and spatial-relation reasoning) once and keeps the KV cache; [`VeriSpace::score`]
+//! continues that cache with all `k` candidates as one batch.
+//!
+//! Weight names follow llava-hf: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
+//! `language_model.*`; VeriSpace's own modules live under `scene.*` and `reward_head.*`, and
+//! LoRA adapters under `adapters.language_model.*`.
+
+use candle_core::{Device, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
+use verispace_common::{Action, Observation};
+use verispace_nn::action_tokenizer::{ActionStats, ActionTokenizer};
+use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache};
+use verispace_nn::lora::LoraConfig;
+use verispace_nn::vision::{Projector, VisionConfig, VisionEncoder};
+
+use super::geometry::{back_project, patch_points, DepthRange};
+use super::objective::RewardHead;
+use super::prompt::{self, Layout, Reasoning, Segment};
+use super::scene::{Aggregation, SceneConfig, SceneEncoder};
+use super::text::TextTokenizer;
+
+/// Everything that fixes the model's shape and behaviour; stored with every checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    /// `tiny` or `llava-1.5-7b`, for people.
+    pub name: String,
+    pub vision: VisionConfig,
+    pub decoder: DecoderConfig,
+    pub scene: SceneConfig,
+    /// Hidden width of the reward head.
+    pub reward_hidden: usize,
+    /// Depth outside this range (metres) is masked.
+    pub depth_min_m: f32,
+    pub depth_max_m: f32,
+    /// `false` is the `no-depth` ablation: RGB only, no 3D anywhere.
+    pub use_depth: bool,
+    pub reasoning: Reasoning,
+    pub layout: Layout,
+    /// Most tokens generated per reasoning segment in `generate` mode.
+    pub reasoning_budget: usize,
+}
+
+impl ModelConfig {
+    /// The CPU configuration: a small ViT and a two-layer decoder, with the paper's token
+    /// layout (one geometry token per patch, 64 GLA seeds, the full prompt).
+    pub fn tiny(vocab_size: usize) -> Self {
+        let vision = VisionConfig {
+            image_size: 224,
+            patch_size: 16,
+            hidden_size: 64,
+            intermediate_size: 128,
+            num_hidden_layers: 3,
+            num_attention_heads: 2,
+        };
+        let decoder = DecoderConfig {
+            vocab_size,
+            hidden_size: 128,
+            intermediate_size: 256,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: 4,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10000.0,
+            max_position_embeddings: 2048,
+            lora: Some(LoraConfig {
+                rank: 16,
+                alpha: 32.0,
+            }),
+            lora_mlp: false,
+        };
+        let scene = SceneConfig {
+            vision_width: vision.hidden_size,
+            decoder_width: decoder.hidden_size,
+            pe_frequencies: 6,
+            pe_wavelength_m: 2.0,
+            pe_hidden: 64,
+            seeds: 64,
+            radius_m: 0.08,
+            max_neighbours: 16,
+            kernel_hidden: 16,
+            voxel_m: 0.05,
+            aggregation: Aggregation::Gla,
+            d3se: true,
+        };
+        ModelConfig {
+            name: "tiny".into(),
+            vision,
+            decoder,
+            scene,
+            reward_hidden: 64,
+            depth_min_m: 0.05,
+            depth_max_m: 3.0,
+            use_depth: true,
+            reasoning: Reasoning::Prompted,
+            layout: Layout::SharedReasoning,
+            reasoning_budget: 48,
+        }
+    }
+
+    /// Checks that the parts fit together.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        if self.scene.vision_width != self.vision.hidden_size {
+            return Err(format!(
+                "scene.vision_width {} differs from vision.hidden_size {}",
+                self.scene.vision_width, self.vision.hidden_size
+            ));
+        }
+        if self.scene.decoder_width != self.decoder.hidden_size {
+            return Err(format!(
+                "scene.decoder_width {} differs from decoder.hidden_size {}",
+                self.scene.decoder_width, self.decoder.hidden_size
+            ));
+        }
+        if self.vision.image_size % self.vision.patch_size != 0 {
+            return Err("vision.image_size must be a multiple of vision.patch_size".into());
+        }
+        Ok(())
+    }
+}
+
+/// The candidate-independent state of one observation.
+#[derive(Clone)]
+pub struct Prefix {
+    cache: KvCache,
+    /// The instruction the prompt was built from; the candidate part repeats its layout.
+    instruction: String,
+    /// Reasoning generated in the shared prefix (shared-reasoning layout, `generate` mode).
+    pub reasoning: Option<String>,
+}
+
+/// Scores and, in `generate` mode, each candidate's reasoning.
+#[derive(Clone, Debug)]
+pub struct ModelScores {
+    pub scores: Vec<f32>,
+    pub reasoning: Option<Vec<String>>,
+}
+
+/// The assembled verifier.
+pub struct VeriSpace {
+    cfg: ModelConfig,
+    vision: VisionEncoder,
+    scene: SceneEncoder,
+    projector: Projector,
+    decoder: Decoder,
+    head: RewardHead,
+    text: TextTokenizer,
+    actions: ActionTokenizer,
+    device: Device,
+}
+
+impl VeriSpace {
+    /// Builds the model from `vb` (a checkpoint, or a `VarMap` for fresh weights).
+    pub fn new(
+        cfg: ModelConfig,
+        text: TextTokenizer,
+        stats: ActionStats,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        cfg.check().map_err(candle_core::Error::msg)?;
+        if text.vocab_size() != cfg.decoder.vocab_size {
+            candle_core::bail!(
+                "the tokenizer has {} ids but decoder.vocab_size is {}",
+                text.vocab_size(),
+                cfg.decoder.vocab_size
+            );
+        }
+        let actions =
+            ActionTokenizer::new(stats, cfg.decoder.vocab_size).map_err(candle_core::Error::msg)?;
+        let device = vb.device().clone();
+        Ok(VeriSpace {
+            vision: VisionEncoder::new(
+                cfg.vision.clone(),
+                vb.pp("vision_tower").pp("vision_model"),
+            )?,
+            scene: SceneEncoder::new(cfg.scene.clone(), vb.pp("scene"))?,
+            projector: Projector::new(
+                cfg.vision.hidden_size,
+                cfg.decoder.hidden_size,
+                vb.pp("multi_modal_projector"),
+            )?,
+            decoder: Decoder::new(
+                cfg.decoder.clone(),
+                vb.pp("language_model"),
+                Some(vb.pp("adapters").pp("language_model")),
+            )?,
+            head: RewardHead::new(
+                cfg.decoder.hidden_size,
+                cfg.reward_hidden,
+                vb.pp("reward_head"),
+            )?,
+            text,
+            actions,
+            device,
+            cfg,
+        })
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    fn embed_ids(&self, ids: &[u32], batch: usize) -> Result<Tensor> {
+        let t = Tensor::from_vec(ids.to_vec(), (1, ids.len()), &self.device)?;
+        let e = self.decoder.embed(&t)?;
+        if batch == 1 {
+            Ok(e)
+        } else {
+            e.repeat((batch, 1, 1))
+        }
+    }
+
+    fn embed_text(&self, text: &str, batch: usize) -> Result<Tensor> {
+        let ids = self.text.encode(text).map_err(candle_core::Error::msg)?;
+        self.embed_ids(&ids, batch)
+    }
+
+    /// Geometry tokens then projected aggregated visual tokens, `[1, n, hidden]`.
+    fn scene_embeds(&self, obs: &Observation) -> Result<Tensor> {
+        let cam = &obs.camera;
+        let (w, h) = (cam.width as usize, cam.height as usize);
+        let pixels = self.vision.preprocess(&cam.rgb, w, h, &self.device)?;
+        let tokens = self.vision.forward(&pixels)?.squeeze(0)?;
+        let patches = if self.cfg.use_depth {
+            let grid = self.cfg.vision.grid();
+            if w < grid || h < grid {
+                candle_core::bail!("a {w}x{h} image is smaller than the {grid}x{grid} patch grid");
+            }
+            let range = DepthRange {
+                min_m: self.cfg.depth_min_m,
+                max_m: self.cfg.depth_max_m,
+            };
+            let map = back_project(
+                &cam.depth.metres(),
+                w,
+                h,
+                &cam.intrinsics,
+                &cam.extrinsics,
+                range,
+            );
+            Some(patch_points(&map, grid, grid))
+        } else {
+            None
+        };
+        let scene = self.scene.forward(&tokens, patches.as_ref())?;
+        let visual = self.projector.forward(&scene.visual)?;
+        let all = match scene.geometry {
+            Some(g) => Tensor::cat(&[g, visual], 0)?,
+            None => visual,
+        };
+        all.unsqueeze(0)
+    }
+
+    /// Greedy generation of up to `budget` tokens for every sequence in the batch, continuing
+    /// `cache` from the logits `last` (`[batch, vocab]`). Returns the generated texts.
+    fn generate(
+        &self,
+        cache: &mut KvCache,
+        mut last: Tensor,
+        budget: usize,
+    ) -> Result<Vec<String>> {
+        let batch = last.dim(0)?;
+        let mut ids: Vec<Vec<u32>> = vec![Vec::new(); batch];
+        let first_action = self.actions.first_id() as u32;
+        for _ in 0..budget {
+            // Action ids are not text: mask them out of the reasoning.
+            let next: Vec<u32> = last
+                .narrow(D::Minus1, 0, first_action as usize)?
+                .argmax(D::Minus1)?
+                .to_vec1()?;
+            for (seq, &t) in ids.iter_mut().zip(&next) {
+                seq.push(t);
+            }
+            let emb = self
+                .decoder
+                .embed(&Tensor::from_vec(next, (batch, 1), &self.device)?)?;
+            let out = self.decoder.forward(&emb, cache, true)?;
+            last = out.logits.expect("asked for logits").squeeze(1)?;
+        }
+        ids.iter()
+            .map(|seq| self.text.decode(seq).map_err(candle_core::Error::msg))
+            .collect()
+    }
+
+    /// Runs `segments` (with no action in them) after `cache` for a batch of `batch`
+    /// identical sequences; returns the generated reasoning of a `Reasoning` segment and the
+    /// final output's last-position hidden state and logits.
+    fn run_shared(
+        &self,
+        segments: &[Segment],
+        obs: Option<&Observation>,
+        cache: &mut KvCache,
+        actions: Option<&Tensor>,
+    ) -> Result<(Option<Vec<String>>, Tensor, Tensor)> {
+        let batch = actions.map(|a| a.dim(0)).transpose()?.unwrap_or(1);
+        let mut pending: Vec<Tensor> = Vec::new();
+        let mut reasoning = None;
+        let mut last: Option<(Tensor, Tensor)> = None;
+        let flush =
+            |pending: &mut Vec<Tensor>, cache: &mut KvCache| -> Result<Option<(Tensor, Tensor)>> {
+                if pending.is_empty() {
+                    return Ok(None);
+                }
+                let x = Tensor::cat(pending, 1)?;
+                pending.clear();
+                let out = self.decoder.forward(&x, cache, true)?;
+                let t = out.hidden.dim(1)?;
+                let hidden = out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?;
+                let logits = out
+                    .logits
+                    .expect("asked for logits")
+                    .narrow(1, t - 1, 1)?
+                    .squeeze(1)?;
+                Ok(Some((hidden, logits)))
+            };
+        for s in segments {
+            match s {
+                Segment::Text(t) => pending.push(self.embed_text(t, batch)?),
+                Segment::Scene => {
+                    pending.push(self.scene_embeds(obs.expect("the scene is in the prefix"))?)
+                }
+                Segment::Action => {
+                    pending.push(actions.expect("candidate segments carry actions").clone())
+                }
+                Segment::Reasoning => {
+                    if let Some(l) = flush(&mut pending, cache)? {
+                        last = Some(l);
+                    }
+                    let logits = last
+                        .as_ref()
+                        .map(|l| l.1.clone())
+                        .expect("reasoning follows a prompt");
+                    reasoning = Some(self.generate(cache, logits, self.cfg.reasoning_budget)?);
+                }
+            }
+        }
+        if let Some(l) = flush(&mut pending, cache)? {
+            last = Some(l);
+        }
+        let (hidden, logits) = last.expect("segments are not empty");
+        Ok((reasoning, hidden, logits))
+    }
+
+    /// Everything the candidates share, computed once.
+    pub fn encode_prefix(&self, obs: &Observation) -> Result<Prefix> {
+        let p = prompt::build(&obs.instruction, self.cfg.reasoning, self.cfg.layout);
+        let mut cache = self.decoder.new_cache();
+        let (reasoning, _, _) = self.run_shared(&p.prefix, Some(obs), &mut cache, None)?;
+        Ok(Prefix {
+            cache,
+            instruction: obs.instruction.clone(),
+            reasoning: reasoning.and_then(|r| r.into_iter().next()),
+        })
+    }
+
+    /// Scores `candidates` as one batch continuing `prefix`.
+    pub fn score(&self, prefix: &Prefix, candidates: &[Action]) -> Result<ModelScores> {
+        let k = candidates.len();
+        let p = prompt::build(&prefix.instruction, self.cfg.reasoning, self.cfg.layout);
+        let ids: Vec<u32> = candidates
+            .iter()
+            .flat_map(|a| self.actions.encode(a))
+            .collect();
+        let actions = self
+            .decoder
+            .embed(&Tensor::from_vec(ids, (k, 7), &self.device)?)?;
+        let mut cache = prefix.cache.expand(k)?;
+        let (reasoning, hidden, _) =
+            self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
+        let scores = self.head.forward(&hidden)?.to_vec1::<f32>()?;
+        let reasoning = match (&prefix.reasoning, reasoning) {
+            (Some(shared), Some(own)) => {
+                Some(own.into_iter().map(|r| format!("{shared}\n{r}")).collect())
+            }
+            (Some(shared), None) => Some(vec![shared.clone(); k]),
+            (None, own) => own,
+        };
+        Ok(ModelScores { scores, reasoning })
+    }
+
+    /// Each candidate scored with its own full sequence, the scene encoded every time: what
+    /// serving without prefix sharing costs, and the reference prefix sharing must equal.
+    pub fn score_unshared(&self, obs: &Observation, candidates: &[Action]) -> Result<Vec<f32>> {
+        let mut out = Vec::with_capacity(candidates.len());
+        for c in candidates {
+            let prefix = self.encode_prefix(obs)?;
+            out.push(self.score(&prefix, std::slice::from_ref(c))?.scores[0]);
+        }
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use candle_core::DType;
+    use candle_nn::VarMap;
+    use verispace_common::{Camera, Depth, Intrinsics, RobotState};
+
+    fn stats() -> ActionStats {
+        ActionStats {
+            q01: [-0.03, -0.03, -0.03, -0.2, -0.2, -0.2, 0.0],
+            q99: [0.03, 0.03, 0.03, 0.2, 0.2, 0.2, 1.0],
+            mask: [true, true, true, true, true, true, false],
+        }
+    }
+
+    pub(crate) fn observation(w: u32, h: u32) -> Observation {
+        let n = (w * h) as usize;
+        Observation {
+            v: 1,
+            robot: "arm".into(),
+            step: 3,
+            stamp_ns: 0,
+            instruction: "put carrot on plate".into(),
+            camera: Camera {
+                width: w,
+                height: h,
+                rgb: (0..n * 3).map(|i| (i * 13 % 256) as u8).collect(),
+                depth: Depth::from_metres(
+                    &(0..n)
+                        .map(|i| {
+                            if i % 17 == 0 {
+                                0.0
+                            } else {
+                                0.6 + 0.001 * (i % 50) as f32
+                            }
+                        })
+                        .collect::<Vec<_>>(),
+                ),
+                intrinsics: Intrinsics {
+                    fx: w as f32,
+                    fy: w as f32,
+                    cx: w as f32 / 2.0,
+                    cy: h as f32 / 2.0,
+                },
+                extrinsics: [
+                    1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0,
+                    1.0,
+                ],
+            },
+            wrist_camera: None,
+            state: RobotState {
+                ee_position: [0.3, 0.0, 0.2],
+                ee_orientation: [0.0, 0.0, 0.0, 1.0],
+                gripper: 1.0,
+            },
+        }
+    }
+
+    pub(crate) fn small(reasoning: Reasoning, layout: Layout) -> (VeriSpace, VarMap) {
+        let text = super::super::text::build_tiny_tokenizer(300).unwrap();
+        let mut cfg = ModelConfig::tiny(text.vocab_size());
+        cfg.vision.image_size = 64;
+        cfg.scene.seeds = 8;
+        cfg.reasoning = reasoning;
+        cfg.layout = layout;
+        cfg.reasoning_budget = 4;
+        let vm = VarMap::new();
+        let model = VeriSpace::new(
+            cfg,
+            text,
+            stats(),
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        (model, vm)
+    }
+
+    fn candidates(k: usize) -> Vec<Action> {
+        (0..k)
+            .map(|i| {
+                Action([
+                    0.004 * i as f32 - 0.01,
+                    0.002,
+                    -0.003 * i as f32,
+                    0.0,
+                    0.01 * i as f32,
+                    0.0,
+                    (i % 2) as f32,
+                ])
+            })
+            .collect()
+    }
+
+    #[test]
+    fn shared_prefix_scores_equal_unshared_in_every_mode() {
+        let obs = observation(80, 60);
+        for (reasoning, layout) in [
+            (Reasoning::Off, Layout::Paper),
+            (Reasoning::Prompted, Layout::Paper),
+            (Reasoning::Prompted, Layout::SharedReasoning),
+            (Reasoning::Generate, Layout::SharedReasoning),
+            (Reasoning::Generate, Layout::Paper),
+        ] {
+            let (model, _vm) = small(reasoning, layout);
+            let cands = candidates(5);
+            let prefix = model.encode_prefix(&obs).unwrap();
+            let shared = model.score(&prefix, &cands).unwrap();
+            let alone = model.score_unshared(&obs, &cands).unwrap();
+            let diff = shared
+                .scores
+                .iter()
+                .zip(&alone)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(diff <= 1e-4, "{reasoning:?}/{layout:?}: {diff}");
+            assert_eq!(shared.reasoning.is_some(), reasoning == Reasoning::Generate);
+            if let Some(r) = &shared.reasoning {
+                assert_eq!(r.len(), 5);
+            }
+        }
+    }
+
+    #[test]
+    fn permuting_the_candidates_permutes_the_scores() {
+        let (model, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        let obs = observation(64, 64);
+        let prefix = model.encode_prefix(&obs).unwrap();
+        let c = candidates(6);
+        let a = model.score(&prefix, &c).unwrap().scores;
+        let order = [3usize, 0, 5, 1, 4, 2];
+        let permuted: Vec<Action> = order.iter().map(|&i| c[i]).collect();
+        let b = model.score(&prefix, &permuted).unwrap().scores;
+        for (j, &i) in order.iter().enumerate() {
+            assert!((b[j] - a[i]).abs() <= 1e-5, "{j}");
+        }
+        assert!(a.iter().all(|s| s.is_finite()));
+    }
+}

@@ -69,6 +69,21 @@ enum BenchCommand {
         #[arg(long, value_delimiter = ',', default_value = "1,2,4,8")]
         replicas: Vec<usize>,
     },
+    /// Prefix-shared scoring of k candidates with the tiny VeriSpace model on the CPU.
+    Verifier {
+        /// Print one JSON object per k.
+        #[arg(long)]
+        json: bool,
+        /// Candidate counts, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
+        k: Vec<usize>,
+        /// Repetitions per k (medians are reported).
+        #[arg(long, default_value_t = 15)]
+        reps: usize,
+        /// The tiny tokenizer.
+        #[arg(long, default_value = "models/tiny/tokenizer.json")]
+        tokenizer: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -153,6 +168,35 @@ async fn main() -> anyhow::Result<()> {
                 }
             })
             .await?;
+            Ok(())
+        }
+        Command::Bench {
+            which:
+                BenchCommand::Verifier {
+                    json,
+                    k,
+                    reps,
+                    tokenizer,
+                },
+        } => {
+            if !json {
+                println!(
+                    "{:>4} {:>10} {:>10} {:>12} {:>8}",
+                    "k", "prefix_ms", "shared_ms", "unshared_ms", "threads"
+                );
+            }
+            tokio::task::block_in_place(|| {
+                bench::verifier::run(&tokenizer, &k, reps, |r| {
+                    if json {
+                        println!("{}", serde_json::to_string(r).expect("row serialises"));
+                    } else {
+                        println!(
+                            "{:>4} {:>10.2} {:>10.2} {:>12.2} {:>8}",
+                            r.k, r.prefix_ms, r.shared_ms, r.unshared_ms, r.threads
+                        );
+                    }
+                })
+            })?;
             Ok(())
         }
         Command::BenchInstrument { which } => run_instrument(which).await,

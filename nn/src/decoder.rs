@@ -83,6 +83,17 @@ impl KvCache {
     }
 }
 
+/// Which kernels a forward pass uses. candle's fused softmax, RMS norm and rotary kernels
+/// are several times faster on the CPU but have no backward pass: whatever lies upstream of
+/// them would silently get no gradient. Training must use [`Mode::Training`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Mode {
+    /// Fused kernels, no gradients.
+    Inference,
+    /// Composite operations only, so gradients reach every trainable tensor.
+    Training,
+}
+
 /// What a forward pass returns.
 pub struct DecoderOutput {
     /// Final-normed hidden states, `[batch, seq, hidden]`.
@@ -114,11 +125,22 @@ impl Rotary {
     }
 
     /// Rotates `x` (`[b, h, t, hd]`) for positions `offset..offset + t`.
-    fn apply(&self, x: &Tensor, offset: usize) -> Result<Tensor> {
+    fn apply(&self, x: &Tensor, offset: usize, mode: Mode) -> Result<Tensor> {
         let t = x.dim(2)?;
-        let cos = self.cos.narrow(0, offset, t)?.to_dtype(x.dtype())?;
-        let sin = self.sin.narrow(0, offset, t)?.to_dtype(x.dtype())?;
-        candle_nn::rotary_emb::rope_slow(x, &cos, &sin)
+        let cos = self
+            .cos
+            .narrow(0, offset, t)?
+            .to_dtype(x.dtype())?
+            .contiguous()?;
+        let sin = self
+            .sin
+            .narrow(0, offset, t)?
+            .to_dtype(x.dtype())?
+            .contiguous()?;
+        match mode {
+            Mode::Inference => candle_nn::rotary_emb::rope(&x.contiguous()?, &cos, &sin),
+            Mode::Training => candle_nn::rotary_emb::rope_slow(x, &cos, &sin),
+        }
     }
 }
 
@@ -226,24 +248,28 @@ impl Decoder {
         embeds: &Tensor,
         cache: &mut KvCache,
         with_logits: bool,
+        mode: Mode,
     ) -> Result<DecoderOutput> {
         let (b, t, _) = embeds.dims3()?;
         let offset = cache.len();
         let mask = causal_mask(t, offset, embeds.device())?;
+        let eps = self.cfg.rms_norm_eps as f32;
+        let norm = |x: &Tensor, w: &Tensor| match mode {
+            Mode::Inference => candle_nn::ops::rms_norm(&x.contiguous()?, w, eps),
+            Mode::Training => candle_nn::ops::rms_norm_slow(x, w, eps),
+        };
         let mut x = embeds.clone();
         for (layer, slot) in self.layers.iter().zip(cache.layers.iter_mut()) {
-            let normed =
-                candle_nn::ops::rms_norm_slow(&x, &layer.input_norm, self.cfg.rms_norm_eps as f32)?;
-            let attn = self.attention(layer, &normed, slot, offset, &mask, b, t)?;
+            let normed = norm(&x, &layer.input_norm)?;
+            let attn = self.attention(layer, &normed, slot, offset, &mask, b, t, mode)?;
             x = (x + attn)?;
-            let normed =
-                candle_nn::ops::rms_norm_slow(&x, &layer.post_norm, self.cfg.rms_norm_eps as f32)?;
+            let normed = norm(&x, &layer.post_norm)?;
             let mlp = layer
                 .down
                 .forward(&(layer.gate.forward(&normed)?.silu()? * layer.up.forward(&normed)?)?)?;
             x = (x + mlp)?;
         }
-        let hidden = candle_nn::ops::rms_norm_slow(&x, &self.norm, self.cfg.rms_norm_eps as f32)?;
+        let hidden = norm(&x, &self.norm)?;
         let logits = if with_logits {
             Some(self.lm_head.forward(&hidden)?)
         } else {
@@ -262,6 +288,7 @@ impl Decoder {
         mask: &Tensor,
         b: usize,
         t: usize,
+        mode: Mode,
     ) -> Result<Tensor> {
         let (nh, nkv, hd) = (
             self.cfg.num_attention_heads,
@@ -271,10 +298,10 @@ impl Decoder {
         let heads = |y: Tensor, n: usize| y.reshape((b, t, n, hd))?.transpose(1, 2)?.contiguous();
         let q = self
             .rotary
-            .apply(&heads(layer.q.forward(x)?, nh)?, offset)?;
+            .apply(&heads(layer.q.forward(x)?, nh)?, offset, mode)?;
         let k = self
             .rotary
-            .apply(&heads(layer.k.forward(x)?, nkv)?, offset)?;
+            .apply(&heads(layer.k.forward(x)?, nkv)?, offset, mode)?;
         let v = heads(layer.v.forward(x)?, nkv)?;
         let (k, v) = match slot.take() {
             Some((pk, pv)) => (Tensor::cat(&[&pk, &k], 2)?, Tensor::cat(&[&pv, &v], 2)?),
@@ -284,7 +311,10 @@ impl Decoder {
         let (k, v) = (repeat_kv(&k, nh / nkv)?, repeat_kv(&v, nh / nkv)?);
         let scores =
             (q.matmul(&k.t()?.contiguous()?)? / (hd as f64).sqrt())?.broadcast_add(mask)?;
-        let probs = candle_nn::ops::softmax(&scores, D::Minus1)?;
+        let probs = match mode {
+            Mode::Inference => candle_nn::ops::softmax_last_dim(&scores)?,
+            Mode::Training => candle_nn::ops::softmax(&scores, D::Minus1)?,
+        };
         let y = probs
             .matmul(&v.contiguous()?)?
             .transpose(1, 2)?
@@ -374,13 +404,25 @@ mod tests {
     fn incremental_decoding_with_the_cache_equals_one_pass() {
         let (d, _, _) = build(false);
         let x = Tensor::randn(0f32, 1.0, (1, 10, 32), &Device::Cpu).unwrap();
-        let full = d.forward(&x, &mut d.new_cache(), true).unwrap();
+        let full = d
+            .forward(&x, &mut d.new_cache(), true, Mode::Training)
+            .unwrap();
         let mut cache = d.new_cache();
         let a = d
-            .forward(&x.narrow(1, 0, 6).unwrap(), &mut cache, true)
+            .forward(
+                &x.narrow(1, 0, 6).unwrap(),
+                &mut cache,
+                true,
+                Mode::Inference,
+            )
             .unwrap();
         let b = d
-            .forward(&x.narrow(1, 6, 4).unwrap(), &mut cache, true)
+            .forward(
+                &x.narrow(1, 6, 4).unwrap(),
+                &mut cache,
+                true,
+                Mode::Inference,
+            )
             .unwrap();
         assert_eq!(cache.len(), 10);
         let joined = Tensor::cat(&[&a.hidden, &b.hidden], 1).unwrap();
@@ -398,12 +440,19 @@ mod tests {
         let prefix = Tensor::randn(0f32, 1.0, (1, 12, 32), &dev).unwrap();
         let cands = Tensor::randn(0f32, 1.0, (k, 7, 32), &dev).unwrap();
         let mut cache = d.new_cache();
-        d.forward(&prefix, &mut cache, false).unwrap();
+        d.forward(&prefix, &mut cache, false, Mode::Inference)
+            .unwrap();
         let mut batch = cache.expand(k).unwrap();
-        let shared = d.forward(&cands, &mut batch, false).unwrap().hidden;
+        let shared = d
+            .forward(&cands, &mut batch, false, Mode::Inference)
+            .unwrap()
+            .hidden;
         for i in 0..k {
             let seq = Tensor::cat(&[&prefix, &cands.narrow(0, i, 1).unwrap()], 1).unwrap();
-            let alone = d.forward(&seq, &mut d.new_cache(), false).unwrap().hidden;
+            let alone = d
+                .forward(&seq, &mut d.new_cache(), false, Mode::Training)
+                .unwrap()
+                .hidden;
             let diff = max_diff(
                 &alone.narrow(1, 12, 7).unwrap(),
                 &shared.narrow(0, i, 1).unwrap(),
@@ -421,7 +470,10 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (2, 6, 32), &dev).unwrap();
         let target = Tensor::randn(0f32, 1.0, (2, 6, 32), &dev).unwrap();
         let loss = |d: &Decoder| {
-            let h = d.forward(&x, &mut d.new_cache(), false).unwrap().hidden;
+            let h = d
+                .forward(&x, &mut d.new_cache(), false, Mode::Training)
+                .unwrap()
+                .hidden;
             (h - &target).unwrap().sqr().unwrap().mean_all().unwrap()
         };
         let mut opt = candle_nn::AdamW::new(

@@ -3,3 +3,4 @@
 
 pub mod fabric;
 pub mod instruments;
+pub mod verifier;

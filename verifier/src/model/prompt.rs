@@ -4,9 +4,11 @@
 //!
 //! In the paper's order the candidate action comes right after the instruction, so only the
 //! scene and the instruction are shared by the `k` candidates. [`Layout::SharedReasoning`]
-//! goes further: the candidate-independent reasoning (step 1, grounding; step 2, the spatial
-//! relations of the current and goal states) moves before the action, into the shared prefix,
-//! and only step 3 is written per candidate.
+//! goes further: everything candidate-independent moves before the action, into the shared
+//! prefix: the evaluation prompt with its three steps and the reasoning about grounding (step
+//! 1) and the spatial relations of the current and goal states (step 2). Per candidate remain
+//! the action, the score question and, in `generate` mode, the step-3 reasoning about that
+//! action.
 
 use serde::{Deserialize, Serialize};
 
@@ -63,6 +65,8 @@ const STEP_2: &str = "Step 2: Spatial reasoning and goal-progress assessment.\n\
 const STEP_3: &str = "Step 3: Verification score estimation.\n\nBased on the above reasoning, evaluate the quality of the robot action. You should also consider the following factors: task success, spatial relationship between the objects and the robot, collision risk, human preferences, and contribution to task completion.\n\n";
 const EVALUATE: &str = "USER: Please evaluate the quality of the robot action.\n\nBefore evaluating the action, explicitly reason about the spatial situation and the contribution to task completion in the following steps:\n\n";
 const FINAL: &str = "\n\nUSER: Please output the final quality score the robot action.\n\nASSISTANT: The quality score of the robot action is";
+const SHARED_QUESTION: &str = "\n\nUSER: What action should the robot take to effectively accomplish the task? Then output the final quality score of that robot action.\n\nASSISTANT: The robot may take the action ";
+const SCORE: &str = " The quality score of the robot action is";
 
 /// Builds the prompt for `instruction` (lower-cased and stripped of a final full stop, as it
 /// follows "attempting to").
@@ -76,12 +80,11 @@ pub fn build(instruction: &str, reasoning: Reasoning, layout: Layout) -> Prompt 
         Segment::Scene,
         Segment::Text(OBSERVATION.into()),
     ];
-    let mut candidate = vec![
-        Segment::Action,
-        Segment::Text(" in the next step.\n\n".into()),
-    ];
-    let steps_with_reasoning = |out: &mut Vec<Segment>, steps: &str| {
-        out.push(Segment::Text(format!("{EVALUATE}{steps}ASSISTANT:")));
+    let mut candidate = vec![Segment::Action];
+    let evaluate = |out: &mut Vec<Segment>| {
+        out.push(Segment::Text(format!(
+            "{EVALUATE}{STEP_1}{STEP_2}{STEP_3}ASSISTANT:"
+        )));
         if reasoning == Reasoning::Generate {
             out.push(Segment::Reasoning);
         }
@@ -89,29 +92,32 @@ pub fn build(instruction: &str, reasoning: Reasoning, layout: Layout) -> Prompt 
     match (reasoning, layout) {
         (Reasoning::Off, _) => {
             prefix.push(Segment::Text(ask));
+            candidate.push(Segment::Text(format!(" in the next step.{FINAL}")));
         }
         (_, Layout::Paper) => {
             prefix.push(Segment::Text(ask));
-            steps_with_reasoning(&mut candidate, &format!("{STEP_1}{STEP_2}{STEP_3}"));
+            candidate.push(Segment::Text(" in the next step.\n\n".into()));
+            evaluate(&mut candidate);
+            candidate.push(Segment::Text(FINAL.into()));
         }
         (_, Layout::SharedReasoning) => {
-            // Steps 1 and 2 depend on the scene and the instruction only.
-            let mut shared = Vec::new();
-            steps_with_reasoning(&mut shared, &format!("{STEP_1}{STEP_2}"));
+            // Everything that does not depend on the candidate comes first: the evaluation
+            // prompt with all three steps, the reasoning about grounding and the current and
+            // goal states, and the score question. Per candidate remain its action tokens,
+            // its step-3 reasoning in `generate` mode, and the score position.
             prefix.push(Segment::Text(format!(
                 "The robot manipulation arm is attempting to {task}.\n\n"
             )));
-            prefix.extend(shared);
-            prefix.push(Segment::Text(
-                "\n\nUSER: What action should the robot take to effectively accomplish the task?\n\nASSISTANT: The robot may take the action ".into(),
-            ));
-            candidate.push(Segment::Text(format!("USER: {STEP_3}ASSISTANT:")));
+            evaluate(&mut prefix);
+            prefix.push(Segment::Text(SHARED_QUESTION.into()));
+            candidate.push(Segment::Text(" in the next step.".into()));
             if reasoning == Reasoning::Generate {
+                candidate.push(Segment::Text(" Step 3:".into()));
                 candidate.push(Segment::Reasoning);
             }
+            candidate.push(Segment::Text(SCORE.into()));
         }
     }
-    candidate.push(Segment::Text(FINAL.into()));
     merge_text(&mut prefix);
     merge_text(&mut candidate);
     Prompt { prefix, candidate }
@@ -201,8 +207,23 @@ ASSISTANT: The quality score of the robot action is";
             Layout::SharedReasoning,
         );
         let (pre, cand) = (text(&shared.prefix), text(&shared.candidate));
-        assert!(pre.contains("Step 1") && pre.contains("Step 2") && !pre.contains("Step 3"));
-        assert!(cand.contains("Step 3") && !cand.contains("Step 1"));
+        assert!(
+            pre.contains("Step 1:")
+                && pre.contains("Step 2:")
+                && pre.contains("Step 3: Verification")
+        );
+        assert!(!cand.contains("Step 1") && !cand.contains("Verification score estimation"));
+        let prompted = build(
+            "put the spoon on the towel",
+            Reasoning::Prompted,
+            Layout::SharedReasoning,
+        );
+        assert_eq!(
+            prompted.candidate.len(),
+            2,
+            "action, then the score question: {:?}",
+            prompted.candidate
+        );
         assert_eq!(
             shared
                 .prefix

@@ -17,7 +17,7 @@ use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use verispace_common::{Action, Observation};
 use verispace_nn::action_tokenizer::{ActionStats, ActionTokenizer};
-use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache};
+use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache, Mode};
 use verispace_nn::lora::LoraConfig;
 use verispace_nn::vision::{Projector, VisionConfig, VisionEncoder};
 
@@ -281,7 +281,7 @@ impl VeriSpace {
             let emb = self
                 .decoder
                 .embed(&Tensor::from_vec(next, (batch, 1), &self.device)?)?;
-            let out = self.decoder.forward(&emb, cache, true)?;
+            let out = self.decoder.forward(&emb, cache, true, Mode::Inference)?;
             last = out.logits.expect("asked for logits").squeeze(1)?;
         }
         ids.iter()
@@ -310,7 +310,7 @@ impl VeriSpace {
                 }
                 let x = Tensor::cat(pending, 1)?;
                 pending.clear();
-                let out = self.decoder.forward(&x, cache, true)?;
+                let out = self.decoder.forward(&x, cache, true, Mode::Inference)?;
                 let t = out.hidden.dim(1)?;
                 let hidden = out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?;
                 let logits = out

@@ -143,6 +143,14 @@ pub struct ModelScores {
     pub reasoning: Option<Vec<String>>,
 }
 
+/// What [`VeriSpace::forward_train`] returns.
+pub struct TrainOutput {
+    /// `[k]` scores.
+    pub scores: Tensor,
+    /// `[k, t, vocab]` logits over the candidate part of the sequence.
+    pub logits: Tensor,
+}
+
 /// The assembled verifier.
 pub struct VeriSpace {
     cfg: ModelConfig,
@@ -385,6 +393,60 @@ impl VeriSpace {
         Ok(ModelScores { scores, reasoning })
     }
 
+    fn embed_segments(
+        &self,
+        segments: &[Segment],
+        obs: &Observation,
+        actions: Option<&Tensor>,
+        batch: usize,
+    ) -> Result<Tensor> {
+        let mut parts = Vec::with_capacity(segments.len());
+        for s in segments {
+            parts.push(match s {
+                Segment::Text(t) => self.embed_text(t, batch)?,
+                Segment::Scene => self.scene_embeds(obs)?,
+                Segment::Action => actions.expect("candidate segments carry actions").clone(),
+                Segment::Reasoning => candle_core::bail!(
+                    "training reads reasoning annotations, it does not generate: use reasoning = prompted or off"
+                ),
+            });
+        }
+        Tensor::cat(&parts, 1)
+    }
+
+    /// The training forward: the scores of `candidates` as a `[k]` tensor that keeps its
+    /// graph, and the logits at every position of the candidate part (`[k, t, vocab]`), with
+    /// composite kernels so gradients reach the scene encoder, the projector, the LoRA
+    /// adapters and the reward head. The prefix is computed once for all `k`.
+    pub fn forward_train(&self, obs: &Observation, candidates: &[Action]) -> Result<TrainOutput> {
+        let k = candidates.len();
+        let p = prompt::build(&obs.instruction, self.cfg.reasoning, self.cfg.layout);
+        let mut cache = self.decoder.new_cache();
+        let prefix = self.embed_segments(&p.prefix, obs, None, 1)?;
+        self.decoder
+            .forward(&prefix, &mut cache, false, Mode::Training)?;
+        let mut cache = cache.expand(k)?;
+        let ids: Vec<u32> = candidates
+            .iter()
+            .flat_map(|a| self.actions.encode(a))
+            .collect();
+        let actions = self
+            .decoder
+            .embed(&Tensor::from_vec(ids, (k, 7), &self.device)?)?;
+        let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
+        let out = self
+            .decoder
+            .forward(&cand, &mut cache, true, Mode::Training)?;
+        let t = out.hidden.dim(1)?;
+        let scores = self
+            .head
+            .forward(&out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?)?;
+        Ok(TrainOutput {
+            scores,
+            logits: out.logits.expect("asked for logits"),
+        })
+    }
+
     /// Each candidate scored with its own full sequence, the scene encoded every time: what
     /// serving without prefix sharing costs, and the reference prefix sharing must equal.
     pub fn score_unshared(&self, obs: &Observation, candidates: &[Action]) -> Result<Vec<f32>> {
@@ -516,6 +578,121 @@ pub(crate) mod tests {
             if let Some(r) = &shared.reasoning {
                 assert_eq!(r.len(), 5);
             }
+        }
+    }
+
+    #[test]
+    fn gradients_reach_every_trainable_part_and_a_step_lowers_the_loss() {
+        use candle_nn::Optimizer;
+        let (model, vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        let obs = observation(64, 64);
+        let c = candidates(4);
+        let pairs = [(0u32, 1u32), (0, 2), (3, 1), (3, 2), (0, 3)];
+        let loss = || {
+            let out = model.forward_train(&obs, &c).unwrap();
+            super::super::objective::bradley_terry(&out.scores, &pairs).unwrap()
+        };
+        // The training forward scores what inference scores.
+        let train = model
+            .forward_train(&obs, &c)
+            .unwrap()
+            .scores
+            .to_vec1::<f32>()
+            .unwrap();
+        let infer = model
+            .score(&model.encode_prefix(&obs).unwrap(), &c)
+            .unwrap()
+            .scores;
+        for (a, b) in train.iter().zip(&infer) {
+            assert!((a - b).abs() <= 1e-4, "{a} vs {b}");
+        }
+        let trainable: Vec<candle_core::Var> = {
+            let data = vm.data().lock().unwrap();
+            let mut names: Vec<&String> = data
+                .keys()
+                .filter(|n| {
+                    [
+                        "scene.",
+                        "multi_modal_projector.",
+                        "adapters.",
+                        "reward_head.",
+                    ]
+                    .iter()
+                    .any(|p| n.starts_with(p))
+                })
+                .collect();
+            names.sort();
+            assert!(
+                names.iter().any(|n| n.contains("lora_a"))
+                    && names
+                        .iter()
+                        .any(|n| n.starts_with("scene.aggregation.kernel"))
+            );
+            names.iter().map(|n| data[*n].clone()).collect()
+        };
+        let mut opt = candle_nn::AdamW::new(
+            trainable.clone(),
+            candle_nn::ParamsAdamW {
+                lr: 1e-3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+        let l0 = loss();
+        // LoRA's B starts at zero, so A's first gradient is zero by construction: step once.
+        opt.backward_step(&l0).unwrap();
+        let l1 = loss();
+        let grads = l1.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for (name, var) in data.iter().filter(|(_, v)| {
+            trainable
+                .iter()
+                .any(|t| t.as_tensor().id() == v.as_tensor().id())
+        }) {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("no gradient for {name}"));
+            let n: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(n > 0.0 && n.is_finite(), "{name}: {n}");
+        }
+        let (a, b): (f32, f32) = (l0.to_scalar().unwrap(), l1.to_scalar().unwrap());
+        assert!(b < a, "one step lowers the loss: {a} -> {b}");
+    }
+
+    #[test]
+    fn every_ablation_builds_saves_loads_and_scores() {
+        let obs = observation(64, 64);
+        let text = super::super::text::build_tiny_tokenizer(300).unwrap();
+        let variants: Vec<(&str, Box<dyn Fn(&mut ModelConfig)>)> = vec![
+            ("no-depth", Box::new(|c| c.use_depth = false)),
+            ("no-d3se", Box::new(|c| c.scene.d3se = false)),
+            ("fps", Box::new(|c| c.scene.aggregation = Aggregation::Fps)),
+            (
+                "voxel",
+                Box::new(|c| c.scene.aggregation = Aggregation::Voxel),
+            ),
+            ("reasoning-off", Box::new(|c| c.reasoning = Reasoning::Off)),
+            (
+                "reasoning-generate",
+                Box::new(|c| c.reasoning = Reasoning::Generate),
+            ),
+        ];
+        for (name, change) in variants {
+            let mut cfg = ModelConfig::tiny(text.vocab_size());
+            cfg.vision.image_size = 64;
+            cfg.scene.seeds = 8;
+            cfg.reasoning_budget = 3;
+            change(&mut cfg);
+            let (model, vm) =
+                super::super::checkpoint::init(cfg, text.clone(), stats(), &Device::Cpu).unwrap();
+            let dir = std::env::temp_dir()
+                .join(format!("verispace-ablation-{name}-{}", std::process::id()));
+            super::super::checkpoint::save(&dir, &model, &stats(), &text, &vm).unwrap();
+            let loaded = super::super::checkpoint::load(&dir, &Device::Cpu).unwrap();
+            let s = loaded
+                .score(&loaded.encode_prefix(&obs).unwrap(), &candidates(3))
+                .unwrap();
+            assert!(s.scores.iter().all(|v| v.is_finite()), "{name}");
         }
     }
 

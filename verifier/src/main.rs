@@ -11,13 +11,25 @@ use verispace_verifier::Config;
 struct Cli {
     #[command(flatten)]
     config: ConfigArgs,
+    /// The device to run the model on: cpu, cuda or cuda:N (overrides `device`).
+    #[arg(long)]
+    device: Option<String>,
+    /// The checkpoint directory to serve (overrides `checkpoint`).
+    #[arg(long)]
+    checkpoint: Option<std::path::PathBuf>,
 }
 
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     verispace_common::telemetry::init_tracing();
     let cli = Cli::parse();
-    let config: Config = config::load(&cli.config, "VERISPACE_VERIFIER_")?;
+    let mut config: Config = config::load(&cli.config, "VERISPACE_VERIFIER_")?;
+    if let Some(device) = cli.device {
+        config.device = device;
+    }
+    if let Some(checkpoint) = cli.checkpoint {
+        config.checkpoint = Some(checkpoint);
+    }
     if cli.config.print_config {
         print!("{}", config::to_toml(&config));
         return Ok(());

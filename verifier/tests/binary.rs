@@ -18,3 +18,30 @@ fn prints_the_effective_config() {
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(text.contains(r#"id = "gpu3-r1""#), "{text}");
 }
+
+#[test]
+fn refuses_to_start_without_a_checkpoint_or_with_an_unknown_device() {
+    let out = Command::new(BIN)
+        .args(["--set", r#"http_addr="127.0.0.1:0""#])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no checkpoint configured"));
+    let out = Command::new(BIN)
+        .args([
+            "--set",
+            r#"http_addr="127.0.0.1:0""#,
+            "--checkpoint",
+            "/nonexistent",
+            "--device",
+            "tpu",
+        ])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("\"tpu\""),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}

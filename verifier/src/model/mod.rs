@@ -10,9 +10,11 @@
 //! - [`text`]: the text tokenizer and the tiny configuration's own, trained here.
 //! - [`verispace`]: the assembled model, with prefix-shared scoring of `k` candidates.
 //! - [`checkpoint`]: strict safetensors + JSON checkpoints.
+//! - [`llava`]: LLaVA-1.5-7B from sharded llava-hf safetensors as the backbone.
 
 pub mod checkpoint;
 pub mod geometry;
+pub mod llava;
 pub mod objective;
 pub mod prompt;
 pub mod scene;

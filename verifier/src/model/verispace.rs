@@ -105,6 +105,55 @@ impl ModelConfig {
         }
     }
 
+    /// LLaVA-1.5-7B's backbone (CLIP ViT-L/14-336, Vicuna-7B with llava-hf's 32064-id
+    /// vocabulary) with the paper's VeriSpace modules and LoRA `r = 512`, `alpha = 128`.
+    pub fn llava_1_5_7b(vocab_size: usize) -> Self {
+        let vision = VisionConfig::vit_large_patch14_336();
+        let decoder = DecoderConfig {
+            vocab_size,
+            hidden_size: 4096,
+            intermediate_size: 11008,
+            num_hidden_layers: 32,
+            num_attention_heads: 32,
+            num_key_value_heads: 32,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10000.0,
+            max_position_embeddings: 4096,
+            lora: Some(LoraConfig {
+                rank: 512,
+                alpha: 128.0,
+            }),
+            lora_mlp: false,
+        };
+        let scene = SceneConfig {
+            vision_width: vision.hidden_size,
+            decoder_width: decoder.hidden_size,
+            pe_frequencies: 10,
+            pe_wavelength_m: 4.0,
+            pe_hidden: 1024,
+            seeds: 256,
+            radius_m: 0.05,
+            max_neighbours: 32,
+            kernel_hidden: 64,
+            voxel_m: 0.03,
+            aggregation: Aggregation::Gla,
+            d3se: true,
+        };
+        ModelConfig {
+            name: "llava-1.5-7b".into(),
+            vision,
+            decoder,
+            scene,
+            reward_hidden: 1024,
+            depth_min_m: 0.05,
+            depth_max_m: 3.0,
+            use_depth: true,
+            reasoning: Reasoning::Generate,
+            layout: Layout::Paper,
+            reasoning_budget: 256,
+        }
+    }
+
     /// Checks that the parts fit together.
     pub fn check(&self) -> std::result::Result<(), String> {
         if self.scene.vision_width != self.vision.hidden_size {

@@ -5,7 +5,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use clap::{Parser, Subcommand};
-use tokio_util::sync::CancellationToken;
 use verispace_cli::bench::{self, instruments};
 use verispace_common::config::{self, ConfigArgs};
 
@@ -111,22 +110,17 @@ enum InstrumentCommand {
     },
 }
 
-fn shutdown_on_signal() -> CancellationToken {
-    let token = CancellationToken::new();
-    let trigger = token.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
-    token
-}
-
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     verispace_common::telemetry::init_tracing();
     match Cli::parse().command {
         Command::Router { config, listen } => {
-            verispace_cli::router::run(config.as_deref(), &listen, shutdown_on_signal()).await
+            verispace_cli::router::run(
+                config.as_deref(),
+                &listen,
+                verispace_common::telemetry::shutdown_on_signal(),
+            )
+            .await
         }
         Command::Bench {
             which:
@@ -222,7 +216,12 @@ async fn run_instrument(which: InstrumentCommand) -> anyhow::Result<()> {
         InstrumentCommand::Sampler { config, cost_ms } => {
             let config: verispace_sampler::Config = config::load(&config, "VERISPACE_SAMPLER_")?;
             let policy = Arc::new(instruments::FixedCostPolicy { cost: ms(cost_ms) });
-            verispace_sampler::run(config, policy, shutdown_on_signal()).await?;
+            verispace_sampler::run(
+                config,
+                policy,
+                verispace_common::telemetry::shutdown_on_signal(),
+            )
+            .await?;
         }
         InstrumentCommand::Scorer {
             config,
@@ -234,7 +233,12 @@ async fn run_instrument(which: InstrumentCommand) -> anyhow::Result<()> {
                 scene_cost: ms(scene_ms),
                 per_candidate: ms(per_candidate_ms),
             };
-            verispace_verifier::run(config, move || Ok(scorer), shutdown_on_signal()).await?;
+            verispace_verifier::run(
+                config,
+                move || Ok(scorer),
+                verispace_common::telemetry::shutdown_on_signal(),
+            )
+            .await?;
         }
         InstrumentCommand::Echo { config } => {
             // The echo reuses the sampler's configuration shape for its zenoh and HTTP settings.
@@ -243,7 +247,7 @@ async fn run_instrument(which: InstrumentCommand) -> anyhow::Result<()> {
                 &config.zenoh,
                 config.http_addr,
                 bench::fabric::ECHO_KEY,
-                shutdown_on_signal(),
+                verispace_common::telemetry::shutdown_on_signal(),
             )
             .await?;
         }

@@ -1,7 +1,6 @@
 //! `verispace-coordinator`: runs the robots' control steps over zenoh.
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_coordinator::Config;
 
@@ -22,12 +21,7 @@ async fn main() -> anyhow::Result<()> {
         print!("{}", config::to_toml(&config));
         return Ok(());
     }
-    let shutdown = CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
+    let shutdown = verispace_common::telemetry::shutdown_on_signal();
     verispace_coordinator::run(config, shutdown).await?;
     Ok(())
 }

@@ -278,45 +278,28 @@ pub async fn run(
         fetch_timeout: Duration::from_millis(config.fetch_timeout_ms),
     };
     let config = Arc::new(config);
-    loop {
-        let query = tokio::select! {
-            _ = shutdown.cancelled() => break,
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
-        };
-        let (policy, cache, session, metrics, config) = (
-            policy.clone(),
-            cache.clone(),
-            session.clone(),
-            metrics.clone(),
-            config.clone(),
-        );
-        tokio::spawn(async move {
-            let bytes = query
-                .payload()
-                .map(|p| p.to_bytes().into_owned())
-                .unwrap_or_default();
-            let result = answer(
-                &bytes, &config, &*policy, &cache, &session, patience, &metrics,
-            )
-            .await;
-            let sent = match result {
-                Ok(reply) => {
-                    query
-                        .reply(query.key_expr().clone(), internal::encode(&reply))
-                        .express(true)
-                        .await
-                }
-                Err(err) => {
-                    tracing::warn!(kind = %err.kind, message = %err.message, "sample request failed");
-                    query.reply_err(internal::encode(&err)).await
-                }
-            };
-            if let Err(e) = sent {
-                tracing::warn!(error = %e, "could not reply to a sample request");
+    let serving = session.clone();
+    verispace_common::net::serve_internal_queries(
+        queryable,
+        "sample",
+        shutdown.clone(),
+        move |bytes| {
+            let (policy, cache, session, metrics, config) = (
+                policy.clone(),
+                cache.clone(),
+                serving.clone(),
+                metrics.clone(),
+                config.clone(),
+            );
+            async move {
+                answer(
+                    &bytes, &config, &*policy, &cache, &session, patience, &metrics,
+                )
+                .await
             }
-        });
-    }
-    drop(queryable);
+        },
+    )
+    .await;
     feed.abort();
     let _ = session.close().await;
     let _ = http.await;

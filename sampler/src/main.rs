@@ -1,7 +1,6 @@
 //! `verispace-sampler`: serves a policy's candidate actions over zenoh.
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_sampler::Config;
 
@@ -23,12 +22,7 @@ async fn main() -> anyhow::Result<()> {
         return Ok(());
     }
     let policy = verispace_sampler::build_policy(&config)?;
-    let shutdown = CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
+    let shutdown = verispace_common::telemetry::shutdown_on_signal();
     verispace_sampler::run(config, policy, shutdown).await?;
     Ok(())
 }

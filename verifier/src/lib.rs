@@ -282,35 +282,16 @@ where
         metrics,
         session: session.clone(),
     });
-    loop {
-        let query = tokio::select! {
-            _ = shutdown.cancelled() => break,
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => break },
-        };
-        let ctx = ctx.clone();
-        tokio::spawn(async move {
-            let bytes = query
-                .payload()
-                .map(|p| p.to_bytes().into_owned())
-                .unwrap_or_default();
-            let sent = match ctx.answer(&bytes).await {
-                Ok(reply) => {
-                    query
-                        .reply(query.key_expr().clone(), internal::encode(&reply))
-                        .express(true)
-                        .await
-                }
-                Err(err) => {
-                    tracing::warn!(kind = %err.kind, message = %err.message, "score request failed");
-                    query.reply_err(internal::encode(&err)).await
-                }
-            };
-            if let Err(e) = sent {
-                tracing::warn!(error = %e, "could not reply to a score request");
-            }
-        });
-    }
-    drop(queryable);
+    verispace_common::net::serve_internal_queries(
+        queryable,
+        "score",
+        shutdown.clone(),
+        move |bytes| {
+            let ctx = ctx.clone();
+            async move { ctx.answer(&bytes).await }
+        },
+    )
+    .await;
     feed.abort();
     let _ = session.close().await;
     let _ = http.await;

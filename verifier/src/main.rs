@@ -1,7 +1,6 @@
 //! `verispace-verifier`: one verifier replica.
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_verifier::Config;
 
@@ -34,12 +33,7 @@ async fn main() -> anyhow::Result<()> {
         print!("{}", config::to_toml(&config));
         return Ok(());
     }
-    let shutdown = CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
+    let shutdown = verispace_common::telemetry::shutdown_on_signal();
     // Loading runs while /health already answers; /ready turns 200 once the model is in.
     let to_load = config.clone();
     verispace_verifier::run(

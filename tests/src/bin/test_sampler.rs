@@ -4,7 +4,6 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_tests::doubles::ScriptedPolicy;
 
@@ -25,12 +24,7 @@ async fn main() -> anyhow::Result<()> {
     let policy = Arc::new(ScriptedPolicy {
         cost: Duration::from_secs_f64(cli.cost_ms / 1e3),
     });
-    let shutdown = CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
+    let shutdown = verispace_common::telemetry::shutdown_on_signal();
     verispace_sampler::run(config, policy, shutdown).await?;
     Ok(())
 }

@@ -3,7 +3,6 @@
 use std::time::Duration;
 
 use clap::Parser;
-use tokio_util::sync::CancellationToken;
 use verispace_common::config::{self, ConfigArgs};
 use verispace_tests::doubles::ReferenceScorer;
 
@@ -28,12 +27,7 @@ async fn main() -> anyhow::Result<()> {
         scene_cost: Duration::from_secs_f64(cli.scene_ms / 1e3),
         per_candidate_cost: Duration::from_secs_f64(cli.per_candidate_ms / 1e3),
     };
-    let shutdown = CancellationToken::new();
-    let trigger = shutdown.clone();
-    tokio::spawn(async move {
-        verispace_common::telemetry::shutdown_signal().await;
-        trigger.cancel();
-    });
+    let shutdown = verispace_common::telemetry::shutdown_on_signal();
     verispace_verifier::run(config, move || Ok(scorer), shutdown).await?;
     Ok(())
 }

@@ -31,8 +31,12 @@ pub enum PrepareError {
         step: u64,
         detail: String,
     },
-    #[error("stored observation {robot}/{step} is invalid: {0}", robot = .1, step = .2)]
-    Invalid(InputError, String, u64),
+    #[error("stored observation {robot}/{step} is invalid: {error}")]
+    Invalid {
+        error: InputError,
+        robot: String,
+        step: u64,
+    },
     #[error("preparing observation {robot}/{step} failed: {detail}")]
     Failed {
         robot: String,
@@ -200,8 +204,13 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
             match reply.result() {
                 Ok(sample) => {
                     let bytes = sample.payload().to_bytes();
-                    return protocol::decode_observation(&bytes, robot, &self.limits)
-                        .map_err(|e| PrepareError::Invalid(e, robot.into(), step));
+                    return protocol::decode_observation(&bytes, robot, &self.limits).map_err(
+                        |error| PrepareError::Invalid {
+                            error,
+                            robot: robot.into(),
+                            step,
+                        },
+                    );
                 }
                 Err(e) => last_err = String::from_utf8_lossy(&e.payload().to_bytes()).into_owned(),
             }

@@ -35,7 +35,7 @@ fn ms(t: Instant) -> f64 {
 }
 
 /// Runs the benchmark for each of `ks` with `reps` repetitions (fewer for the unshared runs of
-/// large `k`), calling `report` per row.
+/// large `k`), calling `report` per row once all are measured.
 pub fn run(
     tokenizer: &Path,
     ks: &[usize],
@@ -69,28 +69,35 @@ pub fn run(
     // Warm-up: first-touch allocations and thread pools.
     let p = model.encode_prefix(&obs)?;
     model.score(&p, &candidates(8))?;
-    let mut rows = Vec::new();
-    for &k in ks {
-        let c = candidates(k);
-        let (mut prefix, mut shared, mut unshared) = (Vec::new(), Vec::new(), Vec::new());
-        for _ in 0..reps.max(1) {
+    // Repetitions are interleaved across k, so every row samples the same stretch of time and
+    // a slow spell of the machine does not land on one row only.
+    let mut prefix = vec![Vec::new(); ks.len()];
+    let mut shared = vec![Vec::new(); ks.len()];
+    let mut unshared = vec![Vec::new(); ks.len()];
+    for rep in 0..reps.max(1) {
+        for (i, &k) in ks.iter().enumerate() {
+            let c = candidates(k);
             let t = Instant::now();
             let p = model.encode_prefix(&obs)?;
-            prefix.push(ms(t));
+            prefix[i].push(ms(t));
             model.score(&p, &c)?;
-            shared.push(ms(t));
+            shared[i].push(ms(t));
+            // Unshared runs cost k full passes; fewer of them for large k.
+            if rep < (reps.max(1) * 4 / k.max(4)).max(1) {
+                let t = Instant::now();
+                model.score_unshared(&obs, &c)?;
+                unshared[i].push(ms(t));
+            }
         }
-        for _ in 0..(reps.max(1) * 4 / k.max(4)).max(1) {
-            let t = Instant::now();
-            model.score_unshared(&obs, &c)?;
-            unshared.push(ms(t));
-        }
-        let round = |v: f64| (v * 100.0).round() / 100.0;
+    }
+    let round = |v: f64| (v * 100.0).round() / 100.0;
+    let mut rows = Vec::new();
+    for (i, &k) in ks.iter().enumerate() {
         let row = Row {
             k,
-            prefix_ms: round(median(prefix)),
-            shared_ms: round(median(shared)),
-            unshared_ms: round(median(unshared)),
+            prefix_ms: round(median(std::mem::take(&mut prefix[i]))),
+            shared_ms: round(median(std::mem::take(&mut shared[i]))),
+            unshared_ms: round(median(std::mem::take(&mut unshared[i]))),
             threads: candle_core::utils::get_num_threads(),
         };
         report(&row);

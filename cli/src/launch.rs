@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
+use verispace_common::{protocol, Camera, Depth, Intrinsics, Observation, RobotState};
+
 /// A loopback TCP port that was free a moment ago.
 pub fn free_port() -> u16 {
     TcpListener::bind("127.0.0.1:0")
@@ -219,4 +221,44 @@ pub async fn wait_ready(p: &mut Spawned, timeout: Duration) -> Result<(), String
         p.name,
         p.log_text()
     ))
+}
+
+/// A synthetic RGB-D observation of a flat table about 0.6 m in front of a camera looking
+/// down, for benchmarks and tests.
+pub fn synthetic_observation(robot: &str, step: u64, width: u32, height: u32) -> Observation {
+    let pixels = (width * height) as usize;
+    let rgb: Vec<u8> = (0..pixels * 3)
+        .map(|i| ((i * 7 + step as usize) % 251) as u8)
+        .collect();
+    let depth: Vec<f32> = (0..pixels)
+        .map(|i| 0.6 + 0.0001 * (i % 97) as f32)
+        .collect();
+    Observation {
+        v: protocol::PROTOCOL_VERSION,
+        robot: robot.into(),
+        step,
+        stamp_ns: 1_700_000_000_000_000_000 + step * 200_000_000,
+        instruction: "put carrot on plate".into(),
+        camera: Camera {
+            width,
+            height,
+            rgb,
+            depth: Depth::from_metres(&depth),
+            intrinsics: Intrinsics {
+                fx: 200.0,
+                fy: 200.0,
+                cx: width as f32 / 2.0,
+                cy: height as f32 / 2.0,
+            },
+            extrinsics: [
+                1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0,
+            ],
+        },
+        wrist_camera: None,
+        state: RobotState {
+            ee_position: [0.3, 0.0, 0.2],
+            ee_orientation: [0.0, 0.0, 0.0, 1.0],
+            gripper: 0.8,
+        },
+    }
 }

@@ -4,19 +4,45 @@ use std::net::SocketAddr;
 use std::time::{Duration, Instant};
 
 use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection};
-use verispace_common::{keys, Camera, Depth, Intrinsics, Observation, RobotState};
+use verispace_common::{keys, Observation};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
 use zenoh::sample::Sample;
 
 pub use verispace_cli::launch::{
-    free_http_addr, free_port, http_get, workspace_bin, Router, Spawned,
+    free_http_addr, free_port, http_get, synthetic_observation as test_observation, workspace_bin,
+    Router, Spawned,
 };
 
 /// Waits for `/ready`, failing the test with the process's log otherwise.
 pub async fn wait_ready(p: &mut Spawned, timeout: Duration) {
     if let Err(e) = verispace_cli::launch::wait_ready(p, timeout).await {
         panic!("{e}");
+    }
+}
+
+/// One get to one queryable: the first reply's payload, or its error payload.
+pub async fn query_once(
+    session: &zenoh::Session,
+    key: String,
+    payload: Vec<u8>,
+) -> Result<Vec<u8>, Vec<u8>> {
+    use zenoh::query::{ConsolidationMode, QueryTarget};
+    let replies = session
+        .get(key)
+        .payload(payload)
+        .target(QueryTarget::BestMatching)
+        .consolidation(ConsolidationMode::None)
+        .timeout(Duration::from_secs(3))
+        .await
+        .expect("the query is sent");
+    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async())
+        .await
+        .expect("a reply within the query timeout")
+        .expect("a reply");
+    match reply.result() {
+        Ok(sample) => Ok(sample.payload().to_bytes().into_owned()),
+        Err(err) => Err(err.payload().to_bytes().into_owned()),
     }
 }
 
@@ -50,45 +76,6 @@ pub async fn scrape(p: &Spawned) -> String {
         .await
         .map(|(_, body)| body)
         .unwrap_or_default()
-}
-
-/// A synthetic RGB-D observation of a flat table 0.6 m in front of the camera.
-pub fn test_observation(robot: &str, step: u64, width: u32, height: u32) -> Observation {
-    let pixels = (width * height) as usize;
-    let rgb: Vec<u8> = (0..pixels * 3)
-        .map(|i| ((i * 7 + step as usize) % 251) as u8)
-        .collect();
-    let depth: Vec<f32> = (0..pixels)
-        .map(|i| 0.6 + 0.0001 * (i % 97) as f32)
-        .collect();
-    Observation {
-        v: protocol::PROTOCOL_VERSION,
-        robot: robot.into(),
-        step,
-        stamp_ns: 1_700_000_000_000_000_000 + step * 200_000_000,
-        instruction: "put carrot on plate".into(),
-        camera: Camera {
-            width,
-            height,
-            rgb,
-            depth: Depth::from_metres(&depth),
-            intrinsics: Intrinsics {
-                fx: 200.0,
-                fy: 200.0,
-                cx: width as f32 / 2.0,
-                cy: height as f32 / 2.0,
-            },
-            extrinsics: [
-                1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0,
-            ],
-        },
-        wrist_camera: None,
-        state: RobotState {
-            ee_position: [0.3, 0.0, 0.2],
-            ee_orientation: [0.0, 0.0, 0.0, 1.0],
-            gripper: 0.8,
-        },
-    }
 }
 
 /// A robot client on a zenoh session, speaking only the robot-facing protocol.

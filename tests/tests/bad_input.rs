@@ -6,25 +6,14 @@ use std::time::Duration;
 
 use verispace_common::internal::{self, ErrorReply, IndexedAction, SampleRequest, ScoreRequest};
 use verispace_common::{keys, Action, Depth, Observation};
-use verispace_tests::harness::{metric, scrape, test_observation, Fabric, TestRobot};
-use zenoh::query::{ConsolidationMode, QueryTarget};
+use verispace_tests::harness::{self, metric, scrape, test_observation, Fabric, TestRobot};
 
 /// Sends `payload` to a queryable and returns its error reply.
 async fn error_reply(session: &zenoh::Session, key: String, payload: Vec<u8>) -> ErrorReply {
-    let replies = session
-        .get(key)
-        .payload(payload)
-        .target(QueryTarget::BestMatching)
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(3))
+    let err = harness::query_once(session, key, payload)
         .await
-        .unwrap();
-    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    let err = reply.result().expect_err("an error reply");
-    internal::decode(&err.payload().to_bytes()).expect("a typed error reply")
+        .expect_err("an error reply");
+    internal::decode(&err).expect("a typed error reply")
 }
 
 fn with(step: u64, f: impl FnOnce(&mut Observation)) -> Observation {

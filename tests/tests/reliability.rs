@@ -279,7 +279,6 @@ async fn late_replica_fetches_a_missed_observation() {
     use verispace_common::internal::{self, IndexedAction, ScoreReply, ScoreRequest};
     use verispace_common::keys;
     use verispace_tests::doubles::{reference_score, scripted_candidate};
-    use zenoh::query::{ConsolidationMode, QueryTarget};
 
     let mut fabric = Fabric::new().await;
     fabric.start_test_sampler("sampler-a", 1.0).await;
@@ -302,22 +301,14 @@ async fn late_replica_fetches_a_missed_observation() {
             action: candidate,
         }],
     };
-    let replies = fabric
-        .router
-        .session
-        .get(keys::score("replica-late"))
-        .payload(internal::encode(&request))
-        .target(QueryTarget::BestMatching)
-        .consolidation(ConsolidationMode::None)
-        .timeout(Duration::from_secs(3))
-        .await
-        .unwrap();
-    let reply = tokio::time::timeout(Duration::from_secs(4), replies.recv_async())
-        .await
-        .unwrap()
-        .unwrap();
-    let sample = reply.result().expect("a score, not an error");
-    let scored: ScoreReply = internal::decode(&sample.payload().to_bytes()).unwrap();
+    let reply = verispace_tests::harness::query_once(
+        &fabric.router.session,
+        keys::score("replica-late"),
+        internal::encode(&request),
+    )
+    .await
+    .expect("a score, not an error");
+    let scored: ScoreReply = internal::decode(&reply).unwrap();
     assert!(scored.fetched_observation);
     assert_eq!(scored.scores, vec![reference_score(step, &candidate)]);
     let text = scrape(&fabric.replicas[1]).await;

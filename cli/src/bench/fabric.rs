@@ -18,7 +18,7 @@ use zenoh::query::{ConsolidationMode, QueryTarget};
 
 use crate::launch::{self, free_http_addr, Router, Spawned};
 use verispace_common::protocol::{self, ActionMsg};
-use verispace_common::{keys, Camera, Depth, Intrinsics, Observation, RobotState};
+use verispace_common::{keys, Observation};
 
 /// Fixed costs of the instruments, in ms.
 pub const SAMPLER_MS: f64 = 20.0;
@@ -54,36 +54,7 @@ pub struct Row {
 
 /// Observation the robot publishes: 224x224 RGB with f32 depth, about 350 KB encoded.
 pub fn bench_observation(step: u64) -> Observation {
-    let (w, h) = (224u32, 224u32);
-    let pixels = (w * h) as usize;
-    Observation {
-        v: protocol::PROTOCOL_VERSION,
-        robot: "bench-arm".into(),
-        step,
-        stamp_ns: 0,
-        instruction: "put carrot on plate".into(),
-        camera: Camera {
-            width: w,
-            height: h,
-            rgb: (0..pixels * 3).map(|i| (i % 251) as u8).collect(),
-            depth: Depth::from_metres(&vec![0.7; pixels]),
-            intrinsics: Intrinsics {
-                fx: 200.0,
-                fy: 200.0,
-                cx: 112.0,
-                cy: 112.0,
-            },
-            extrinsics: [
-                1.0, 0.0, 0.0, 0.3, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.8, 0.0, 0.0, 0.0, 1.0,
-            ],
-        },
-        wrist_camera: None,
-        state: RobotState {
-            ee_position: [0.3, 0.0, 0.2],
-            ee_orientation: [0.0, 0.0, 0.0, 1.0],
-            gripper: 1.0,
-        },
-    }
+    launch::synthetic_observation("bench-arm", step, 224, 224)
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {

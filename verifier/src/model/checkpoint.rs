@@ -139,16 +139,9 @@ pub fn load(dir: &Path, device: &Device) -> Result<VeriSpace, CheckpointError> {
 mod tests {
     use super::*;
     use crate::model::prompt::{Layout, Reasoning};
+    use crate::model::verispace::tests::stats;
     use candle_core::Tensor;
     use verispace_common::Action;
-
-    fn stats() -> ActionStats {
-        ActionStats {
-            q01: [-0.03, -0.03, -0.03, -0.2, -0.2, -0.2, 0.0],
-            q99: [0.03, 0.03, 0.03, 0.2, 0.2, 0.2, 1.0],
-            mask: [true, true, true, true, true, true, false],
-        }
-    }
 
     fn small() -> (VeriSpace, VarMap, TextTokenizer) {
         let text = crate::model::text::build_tiny_tokenizer(300).unwrap();

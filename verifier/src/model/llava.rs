@@ -95,17 +95,10 @@ pub fn load(
 mod tests {
     use super::*;
     use crate::model::prompt::{Layout, Reasoning};
+    use crate::model::verispace::tests::stats;
     use candle_core::Tensor;
     use std::collections::HashMap;
     use verispace_common::Action;
-
-    fn stats() -> ActionStats {
-        ActionStats {
-            q01: [-0.03, -0.03, -0.03, -0.2, -0.2, -0.2, 0.0],
-            q99: [0.03, 0.03, 0.03, 0.2, 0.2, 0.2, 1.0],
-            mask: [true, true, true, true, true, true, false],
-        }
-    }
 
     /// LLaVA-1.5-7B's layout scaled down: same modules, names and head structure.
     fn scaled_down(vocab: usize) -> ModelConfig {

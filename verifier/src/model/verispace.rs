@@ -515,7 +515,7 @@ pub(crate) mod tests {
     use candle_nn::VarMap;
     use verispace_common::{Camera, Depth, Intrinsics, RobotState};
 
-    fn stats() -> ActionStats {
+    pub(crate) fn stats() -> ActionStats {
         ActionStats {
             q01: [-0.03, -0.03, -0.03, -0.2, -0.2, -0.2, 0.0],
             q99: [0.03, 0.03, 0.03, 0.2, 0.2, 0.2, 1.0],

@@ -387,19 +387,6 @@ mod tests {
         (d, base, adapters)
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    }
-
     #[test]
     fn incremental_decoding_with_the_cache_equals_one_pass() {
         let (d, _, _) = build(false);
@@ -426,10 +413,10 @@ mod tests {
             .unwrap();
         assert_eq!(cache.len(), 10);
         let joined = Tensor::cat(&[&a.hidden, &b.hidden], 1).unwrap();
-        assert!(max_diff(&joined, &full.hidden) < 1e-5);
+        assert!(crate::max_abs_diff(&joined, &full.hidden) < 1e-5);
         let logits = Tensor::cat(&[a.logits.unwrap(), b.logits.unwrap()], 1).unwrap();
         assert_eq!(logits.dims(), &[1, 10, 300]);
-        assert!(max_diff(&logits, &full.logits.unwrap()) < 1e-4);
+        assert!(crate::max_abs_diff(&logits, &full.logits.unwrap()) < 1e-4);
     }
 
     #[test]
@@ -453,7 +440,7 @@ mod tests {
                 .forward(&seq, &mut d.new_cache(), false, Mode::Training)
                 .unwrap()
                 .hidden;
-            let diff = max_diff(
+            let diff = crate::max_abs_diff(
                 &alone.narrow(1, 12, 7).unwrap(),
                 &shared.narrow(0, i, 1).unwrap(),
             );

@@ -13,3 +13,18 @@ pub mod action_tokenizer;
 pub mod decoder;
 pub mod lora;
 pub mod vision;
+
+/// The largest absolute element-wise difference of two tensors, for tests.
+#[cfg(test)]
+pub(crate) fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar()
+        .unwrap()
+}

@@ -184,30 +184,12 @@ mod tests {
         assert_eq!(got.dims(), &[1, 16, 16]);
         let states = two.output_hidden_states(&px).unwrap();
         let want = states[1].i((.., 1.., ..)).unwrap();
-        let diff: f32 = (got.clone() - &want)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let diff = crate::max_abs_diff(&got, &want);
         assert!(diff < 1e-5, "{diff}");
         let last = three.vit.output_hidden_states(&px).unwrap()[2]
             .i((.., 1.., ..))
             .unwrap();
-        let diff: f32 = (got - last)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let diff = crate::max_abs_diff(&got, &last);
         assert!(diff > 1e-3, "the last layer is not what LLaVA uses");
     }
 

@@ -46,6 +46,18 @@ pub async fn query_once(
     }
 }
 
+/// The index the coordinator must choose: the highest score, the lowest index on ties.
+pub fn argmax(scores: &[Option<f32>]) -> usize {
+    (0..scores.len())
+        .max_by(|&a, &b| {
+            scores[a]
+                .partial_cmp(&scores[b])
+                .expect("finite scores")
+                .then(b.cmp(&a))
+        })
+        .expect("at least one candidate")
+}
+
 /// The value of the sample `name{labels}` in Prometheus text, if present.
 pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
     text.lines()

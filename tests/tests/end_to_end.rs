@@ -53,14 +53,7 @@ async fn run_case(k: u32, replicas: usize) {
             assert_eq!(record.scores[i], Some(expected), "score of candidate {i}");
             replicas_used.insert(record.scored_by[i].clone().expect("scored"));
         }
-        let argmax = (0..k as usize)
-            .max_by(|&a, &b| {
-                record.scores[a]
-                    .partial_cmp(&record.scores[b])
-                    .unwrap()
-                    .then(b.cmp(&a))
-            })
-            .unwrap();
+        let argmax = harness::argmax(&record.scores);
         assert_eq!(record.chosen, Some(argmax as u32));
         assert_eq!(action.action, record.candidates[argmax]);
         assert_eq!(record.action, Some(action.action));
@@ -150,13 +143,6 @@ async fn openvla_backend_with_augmentation() {
         "initial samples plus Gaussian draws fill k"
     );
     assert!(action.verified);
-    let argmax = (0..16)
-        .max_by(|&a, &b| {
-            record.scores[a]
-                .partial_cmp(&record.scores[b])
-                .unwrap()
-                .then(b.cmp(&a))
-        })
-        .unwrap();
+    let argmax = harness::argmax(&record.scores);
     assert_eq!(record.chosen, Some(argmax as u32));
 }

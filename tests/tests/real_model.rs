@@ -9,7 +9,7 @@ use std::time::Duration;
 use candle_core::Device;
 use verispace_common::Action;
 use verispace_nn::action_tokenizer::ActionStats;
-use verispace_tests::harness::{test_observation, Fabric, TestRobot};
+use verispace_tests::harness::{self, test_observation, Fabric, TestRobot};
 use verispace_verifier::model::{checkpoint, text::TextTokenizer, verispace::ModelConfig};
 
 fn tiny_checkpoint() -> PathBuf {
@@ -64,14 +64,7 @@ async fn replicas_serve_the_verispace_model() {
                 "candidate {i}: fabric {got}, in-process {want}"
             );
         }
-        let argmax = (0..8)
-            .max_by(|&a, &b| {
-                record.scores[a]
-                    .partial_cmp(&record.scores[b])
-                    .unwrap()
-                    .then(b.cmp(&a))
-            })
-            .unwrap();
+        let argmax = harness::argmax(&record.scores);
         assert_eq!(record.chosen, Some(argmax as u32));
     }
 }

@@ -38,6 +38,22 @@ enum Command {
         #[arg(long, default_value_t = verispace_verifier::model::text::TINY_BPE_VOCAB)]
         bpe_vocab: usize,
     },
+    /// Write scripted-expert demonstrations from the simulator, one HDF5 file per task in the
+    /// robomimic/LIBERO layout.
+    Collect {
+        /// Tasks, comma-separated (carrot, eggplant, stack, spoon).
+        #[arg(long, value_delimiter = ',', default_value = "carrot,eggplant,stack,spoon")]
+        tasks: Vec<verispace_sim::Task>,
+        /// Successful demonstrations per task.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        /// Seed of each task's first episode.
+        #[arg(long, default_value_t = 0)]
+        first_seed: u64,
+        /// Output directory.
+        #[arg(long, default_value = "data/sim")]
+        out: PathBuf,
+    },
     /// Benchmarks that run the real processes.
     Bench {
         #[command(subcommand)]
@@ -82,6 +98,15 @@ enum BenchCommand {
         /// The tiny tokenizer.
         #[arg(long, default_value = "models/tiny/tokenizer.json")]
         tokenizer: PathBuf,
+    },
+    /// The simulator's rendering and physics speed, and the scripted expert's success.
+    Sim {
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+        /// Expert episodes per task.
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
     },
 }
 
@@ -191,6 +216,47 @@ async fn main() -> anyhow::Result<()> {
                     }
                 })
             })?;
+            Ok(())
+        }
+        Command::Bench {
+            which: BenchCommand::Sim { json, episodes },
+        } => {
+            let report = tokio::task::block_in_place(|| {
+                bench::sim::run(episodes, &verispace_sim::EnvConfig::default())
+            });
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "{}x{}: render {:.0} fps, physics {:.0} steps/s, control loop {:.0} steps/s",
+                    report.width,
+                    report.height,
+                    report.render_fps,
+                    report.physics_steps_per_s,
+                    report.control_steps_per_s
+                );
+                for (task, rate) in &report.expert_success {
+                    println!("expert {task}: {:.0} % of {}", rate * 100.0, report.expert_episodes);
+                }
+            }
+            Ok(())
+        }
+        Command::Collect {
+            tasks,
+            episodes,
+            first_seed,
+            out,
+        } => {
+            let options = verispace_cli::collect::CollectOptions {
+                tasks,
+                episodes,
+                first_seed,
+                out_dir: out,
+                env: verispace_sim::EnvConfig::default(),
+                progress: true,
+            };
+            let summary = tokio::task::block_in_place(|| verispace_cli::collect::collect(&options))?;
+            println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }
         Command::BenchInstrument { which } => run_instrument(which).await,

@@ -3,4 +3,5 @@
 
 pub mod fabric;
 pub mod instruments;
+pub mod sim;
 pub mod verifier;

@@ -1,0 +1,70 @@
+//! The simulator's speed and the scripted expert's success.
+//!
+//! Rendering and physics are timed separately on this thread (the renderer is
+//! single-threaded, so this is "one core"). The expert runs every task over the given seeds
+//! under the nominal variant, the way `verispace collect` runs it.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
+
+/// What `verispace bench sim` measures.
+#[derive(Clone, Debug, Serialize)]
+pub struct SimReport {
+    pub width: usize,
+    pub height: usize,
+    /// RGB-D frames rendered per second on one core.
+    pub render_fps: f64,
+    /// Physics steps (10 ms each by default) simulated per second on one core, gripper,
+    /// grasping and collision checks included.
+    pub physics_steps_per_s: f64,
+    /// Control steps per second of the whole loop (render, expert, physics).
+    pub control_steps_per_s: f64,
+    /// Episodes per task behind `expert_success`.
+    pub expert_episodes: usize,
+    /// The expert's success rate per task.
+    pub expert_success: BTreeMap<String, f64>,
+}
+
+/// Runs the benchmark with `episodes` expert episodes per task (seeds 0..episodes).
+pub fn run(episodes: usize, config: &EnvConfig) -> SimReport {
+    let mut render_time = Duration::ZERO;
+    let mut frames = 0usize;
+    let mut physics_time = Duration::ZERO;
+    let mut physics_steps = 0u64;
+    let mut control_steps = 0usize;
+    let loop_started = Instant::now();
+    let mut expert_success = BTreeMap::new();
+    for task in Task::ALL {
+        let mut successes = 0;
+        for seed in 0..episodes as u64 {
+            let mut episode = Episode::new(task, Variant::Nominal, seed, config);
+            let steps_before = episode.world().physics_steps();
+            while !episode.done() {
+                let t = Instant::now();
+                std::hint::black_box(episode.render());
+                render_time += t.elapsed();
+                frames += 1;
+                let action = expert::act(episode.world());
+                let t = Instant::now();
+                episode.step(&action);
+                physics_time += t.elapsed();
+                control_steps += 1;
+            }
+            physics_steps += episode.world().physics_steps() - steps_before;
+            successes += episode.success() as usize;
+        }
+        expert_success.insert(task.slug().to_string(), successes as f64 / episodes.max(1) as f64);
+    }
+    SimReport {
+        width: config.camera.width,
+        height: config.camera.height,
+        render_fps: frames as f64 / render_time.as_secs_f64(),
+        physics_steps_per_s: physics_steps as f64 / physics_time.as_secs_f64(),
+        control_steps_per_s: control_steps as f64 / loop_started.elapsed().as_secs_f64(),
+        expert_episodes: episodes,
+        expert_success,
+    }
+}

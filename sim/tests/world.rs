@@ -1,0 +1,231 @@
+//! Physics, grasping, collisions, episodes and the expert.
+
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use verispace_common::Action;
+use verispace_sim::objects;
+use verispace_sim::world::{CollisionPolicy, Layout, Role, World, WorldConfig};
+use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
+
+fn pose(x: f32, y: f32, z: f32, yaw: f32) -> Isometry3<f32> {
+    Isometry3::from_parts(
+        Translation3::new(x, y, z),
+        UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+    )
+}
+
+/// A carrot at (0.4, 0.1) with the given yaw, a plate at (0.45, -0.15) and a red ball at
+/// (0.3, 0.0).
+fn carrot_layout(yaw: f32) -> Layout {
+    let carrot = objects::carrot();
+    let plate = objects::plate();
+    let ball = objects::distractors().remove(0);
+    Layout {
+        task: Task::Carrot,
+        variant: Variant::Nominal,
+        objects: vec![
+            (carrot.clone(), Role::Source, pose(0.4, 0.1, carrot.rest_height, yaw)),
+            (plate.clone(), Role::Target, pose(0.45, -0.15, plate.rest_height, 0.0)),
+            (ball.clone(), Role::Distractor, pose(0.3, 0.0, ball.rest_height, 0.0)),
+        ],
+        pedestals: vec![],
+    }
+}
+
+/// Moves the tool centre point to `goal` with the given yaw in steps the per-step limit
+/// allows, keeping the gripper at `gripper`.
+fn move_to(world: &mut World, goal: Vector3<f32>, yaw: f32, gripper: f32) {
+    for _ in 0..40 {
+        let p = world.ee_pose().translation.vector;
+        let x = world.ee_pose().rotation * Vector3::x();
+        let d = goal - p;
+        let dyaw = yaw - x.y.atan2(x.x);
+        if d.norm() < 1e-4 && dyaw.abs() < 1e-4 {
+            return;
+        }
+        world.step(&Action([
+            d.x.clamp(-0.04, 0.04),
+            d.y.clamp(-0.04, 0.04),
+            d.z.clamp(-0.04, 0.04),
+            0.0,
+            0.0,
+            dyaw.clamp(-0.2, 0.2),
+            gripper,
+        ]));
+    }
+}
+
+fn settle(world: &mut World, steps: usize) {
+    for _ in 0..steps {
+        let opening = world.gripper_opening();
+        world.step(&Action::hold(opening));
+    }
+}
+
+#[test]
+fn resting_objects_stay_put_and_a_released_object_falls_onto_its_support() {
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    let before: Vec<_> = (0..3).map(|i| world.object_pose(i).translation.vector).collect();
+    settle(&mut world, 20);
+    for (i, b) in before.iter().enumerate() {
+        let moved = (world.object_pose(i).translation.vector - b).norm();
+        assert!(moved < 0.003, "object {i} drifted {moved} m at rest");
+    }
+    // Grasp the carrot, carry it over the plate 10 cm up, and let go.
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.1), 0.0, 1.0);
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), Some(0), "an aligned, centred grasp holds");
+    move_to(&mut world, Vector3::new(0.45, -0.15, 0.12), 0.0, 0.0);
+    let carried = world.object_pose(0).translation.vector;
+    assert!((carried.z - 0.12).abs() < 0.01, "the held carrot follows the gripper: {carried}");
+    world.step(&Action::hold(1.0));
+    assert_eq!(world.held(), None);
+    settle(&mut world, 5);
+    let z = world.object_pose(0).translation.z;
+    let plate_top = 2.0 * objects::plate().rest_height;
+    assert!(
+        (z - (plate_top + objects::carrot().rest_height)).abs() < 0.004,
+        "the released carrot rests on the plate: z = {z}"
+    );
+    assert!(world.source_on_target());
+}
+
+#[test]
+fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
+    // Off by 3 cm across the fingers: the fingers close on air.
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.4, 0.13, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), None, "an off-centre grasp must not hold");
+
+    // Centred but turned 60 degrees from the carrot's long axis: no grasp either.
+    let mut world = World::new(&carrot_layout(std::f32::consts::FRAC_PI_3), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), None, "a misaligned grasp on an elongated object must not hold");
+
+    // The same yaw error on the round ball does not matter.
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.3, 0.0, 0.1), std::f32::consts::FRAC_PI_3, 1.0);
+    move_to(&mut world, Vector3::new(0.3, 0.0, 0.02), std::f32::consts::FRAC_PI_3, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), Some(2), "a centred grasp on the ball holds at any yaw");
+}
+
+#[test]
+fn sweeping_through_an_object_knocks_it_away_or_fails_the_episode() {
+    // Knock: sweep the open gripper low through the ball at (0.3, 0.0).
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.3, 0.1, 0.02), 0.0, 1.0);
+    move_to(&mut world, Vector3::new(0.3, -0.1, 0.02), 0.0, 1.0);
+    let ball = world.object_pose(2).translation.vector;
+    assert!(
+        (ball.xy() - Vector3::new(0.3, 0.0, 0.0).xy()).norm() > 0.02,
+        "the ball was not pushed: {ball}"
+    );
+    assert!(world.collisions() > 0);
+    assert!(world.failure().is_none());
+
+    // Fail: the same sweep ends the episode at the first contact.
+    let config = WorldConfig {
+        collision: CollisionPolicy::Fail,
+        ..WorldConfig::default()
+    };
+    let mut world = World::new(&carrot_layout(0.0), config);
+    move_to(&mut world, Vector3::new(0.3, 0.1, 0.02), 0.0, 1.0);
+    move_to(&mut world, Vector3::new(0.3, -0.1, 0.02), 0.0, 1.0);
+    let reason = world.failure().expect("the collision fails the episode");
+    assert!(reason.contains("red ball"), "{reason}");
+}
+
+#[test]
+fn the_arm_stops_at_the_table_and_a_held_object_pressed_into_it_slips() {
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.1), 0.0, 1.0);
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), Some(0));
+    // Tilting while pressing down drives the carrot's end into the table.
+    for _ in 0..6 {
+        world.step(&Action([0.0, 0.0, -0.05, 0.0, 0.25, 0.0, 0.0]));
+    }
+    assert_eq!(world.held(), None, "the pressed carrot slipped out of the fingers");
+    let z = world.object_pose(0).translation.z;
+    assert!(z > 0.0, "the carrot stays above the table: {z}");
+}
+
+#[test]
+fn the_same_seed_gives_the_same_episode() {
+    let run = |seed: u64| {
+        let mut ep = Episode::new(Task::Stack, Variant::Nominal, seed, &EnvConfig::default());
+        for _ in 0..25 {
+            let a = expert::act(ep.world());
+            ep.step(&a);
+        }
+        (ep.render().rgb, ep.privileged())
+    };
+    let (rgb_a, state_a) = run(7);
+    let (rgb_b, state_b) = run(7);
+    assert_eq!(state_a, state_b, "object poses differ between identical runs");
+    assert!(rgb_a == rgb_b, "frames differ between identical runs");
+    let (_, state_c) = run(8);
+    assert_ne!(state_a, state_c, "another seed gives another layout");
+}
+
+#[test]
+fn layouts_have_one_to_three_distractors_and_no_overlaps() {
+    for seed in 0..50 {
+        let layout = Layout::sample(Task::Spoon, Variant::Nominal, seed);
+        let distractors = layout.objects.iter().filter(|o| o.1 == Role::Distractor).count();
+        assert!((1..=3).contains(&distractors), "seed {seed}: {distractors}");
+        for (i, a) in layout.objects.iter().enumerate() {
+            for b in &layout.objects[i + 1..] {
+                let d = (a.2.translation.vector - b.2.translation.vector).xy().norm();
+                assert!(d > a.0.footprint_radius + b.0.footprint_radius, "seed {seed} overlaps");
+            }
+        }
+    }
+}
+
+#[test]
+fn out_of_distribution_variants_change_what_they_say() {
+    let raised = Layout::sample(Task::Carrot, Variant::RaisedTwo, 3);
+    assert_eq!(raised.pedestals.len(), 2);
+    let plate = raised.objects.iter().find(|o| o.1 == Role::Target).unwrap();
+    let expected = 4.0 * objects::PEDESTAL_HALF[2] + objects::plate().rest_height;
+    assert!((plate.2.translation.z - expected).abs() < 1e-6);
+
+    let seen: Vec<&str> = objects::distractors().iter().map(|o| o.name).collect();
+    for seed in 0..20 {
+        let unseen = Layout::sample(Task::Carrot, Variant::UnseenObjects, seed);
+        for o in unseen.objects.iter().filter(|o| o.1 == Role::Distractor) {
+            assert!(!seen.contains(&o.0.name), "{} is a training distractor", o.0.name);
+        }
+    }
+
+    let nominal = Episode::new(Task::Carrot, Variant::Nominal, 3, &EnvConfig::default());
+    let noisy = Episode::new(Task::Carrot, Variant::SensorNoise, 3, &EnvConfig::default());
+    assert_ne!(nominal.camera().extrinsics(), noisy.camera().extrinsics());
+    let frame = noisy.render();
+    let holes = frame.depth.iter().filter(|d| **d == 0.0).count();
+    assert!(holes > 0, "noisy depth has dropouts");
+    let obs = noisy.observation("sim-0", &frame, 0);
+    assert_eq!(obs.camera.depth.encoding, verispace_common::DepthEncoding::U16);
+}
+
+#[test]
+fn the_expert_succeeds_on_every_task() {
+    // 100 seeds per task, as the issue asks; the expert must reach 95 %.
+    for task in Task::ALL {
+        let mut successes = 0;
+        for seed in 0..100 {
+            let mut ep = Episode::new(task, Variant::Nominal, seed, &EnvConfig::default());
+            while !ep.done() {
+                let a = expert::act(ep.world());
+                ep.step(&a);
+            }
+            successes += ep.success() as usize;
+        }
+        assert!(successes >= 95, "{task}: expert succeeded {successes}/100");
+    }
+}

@@ -4,10 +4,18 @@
 //! layout and stops a few steps after the first success (the back-off that follows the
 //! release), as LIBERO's demonstrations end at success; failed episodes are kept out, so every
 //! demonstration shows the task done.
+//!
+//! With `noise` above zero the robot executes the expert's action plus Gaussian noise while the
+//! file records the expert's own action (DART-style noise injection): the demonstrations then
+//! also show how to recover from the small errors a learned policy makes, which behaviour
+//! cloning otherwise never sees.
 
 use std::path::PathBuf;
 
 use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
 use verispace_dataset::{Demo, Writer};
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -23,6 +31,9 @@ pub struct CollectOptions {
     /// Seed of each task's first episode; seeds then count up.
     pub first_seed: u64,
     pub out_dir: PathBuf,
+    /// Standard deviation of the noise added to the executed translation, metres per axis
+    /// (the yaw gets four times as much in radians); 0 executes the expert's actions exactly.
+    pub noise: f32,
     pub env: EnvConfig,
     /// Show a progress bar on stderr.
     pub progress: bool,
@@ -62,13 +73,14 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
             "task": task.slug(),
             "instruction": task.instruction(),
             "env": options.env,
+            "noise": options.noise,
         });
         let mut writer = Writer::create(&path, &env_args)?;
         let mut seed = options.first_seed;
         let mut written = 0;
         while written < options.episodes {
             bar.set_message(format!("{task} seed {seed}"));
-            match demonstrate(*task, seed, &options.env) {
+            match demonstrate(*task, seed, options.noise, &options.env) {
                 Some(demo) => {
                     summary.steps += demo.len();
                     writer.add(&demo)?;
@@ -90,9 +102,12 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
     Ok(summary)
 }
 
-/// One expert demonstration of `task` from `seed`, or `None` if the expert failed.
-pub fn demonstrate(task: Task, seed: u64, env: &EnvConfig) -> Option<Demo> {
+/// One expert demonstration of `task` from `seed`, executed with `noise` (see the module
+/// documentation), or `None` if the expert failed.
+pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option<Demo> {
     let mut episode = Episode::new(task, Variant::Nominal, seed, env);
+    let mut rng = StdRng::seed_from_u64(seed ^ 0xDA27);
+    let unit = Normal::new(0.0f32, 1.0).expect("unit normal");
     let camera = episode.camera().clone();
     let names = episode.privileged().names;
     let mut demo = Demo {
@@ -110,7 +125,13 @@ pub fn demonstrate(task: Task, seed: u64, env: &EnvConfig) -> Option<Demo> {
         object_names: names,
         object_poses: Some(vec![]),
         held: Some(vec![]),
-        meta: serde_json::json!({ "task": task.slug(), "seed": seed, "variant": "nominal", "success": true }),
+        meta: serde_json::json!({
+            "task": task.slug(),
+            "seed": seed,
+            "variant": "nominal",
+            "noise": noise,
+            "success": true,
+        }),
     };
     let mut after_success = None;
     while !episode.done() {
@@ -129,7 +150,14 @@ pub fn demonstrate(task: Task, seed: u64, env: &EnvConfig) -> Option<Demo> {
         push_one(&mut demo.extrinsics, camera.extrinsics());
         push_one(&mut demo.object_poses, privileged.poses);
         push_one(&mut demo.held, privileged.held);
-        episode.step(&action);
+        let mut executed = action;
+        if noise > 0.0 {
+            for d in 0..3 {
+                executed.0[d] += noise * unit.sample(&mut rng);
+            }
+            executed.0[5] += 4.0 * noise * unit.sample(&mut rng);
+        }
+        episode.step(&executed);
         if after_success.is_none() && episode.success() {
             after_success = Some(0);
         }

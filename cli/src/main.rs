@@ -53,7 +53,13 @@ enum Command {
         /// Output directory.
         #[arg(long, default_value = "data/sim")]
         out: PathBuf,
+        /// Noise on the executed translation, metres (the recorded action stays the expert's).
+        #[arg(long, default_value_t = 0.005)]
+        noise: f32,
     },
+    /// Train the base policy by behaviour cloning on demonstrations (HDF5), with checkpoints
+    /// and resume.
+    TrainPolicy(verispace_cli::train_policy::TrainPolicyOptions),
     /// Benchmarks that run the real processes.
     Bench {
         #[command(subcommand)]
@@ -107,6 +113,12 @@ enum BenchCommand {
         /// Expert episodes per task.
         #[arg(long, default_value_t = 100)]
         episodes: usize,
+        /// The base policy checkpoint to evaluate greedily.
+        #[arg(long, default_value = "models/policy")]
+        policy: PathBuf,
+        /// Base policy episodes per task.
+        #[arg(long, default_value_t = 25)]
+        policy_episodes: usize,
     },
 }
 
@@ -219,11 +231,36 @@ async fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench {
-            which: BenchCommand::Sim { json, episodes },
+            which:
+                BenchCommand::Sim {
+                    json,
+                    episodes,
+                    policy,
+                    policy_episodes,
+                },
         } => {
-            let report = tokio::task::block_in_place(|| {
-                bench::sim::run(episodes, &verispace_sim::EnvConfig::default())
-            });
+            let env = verispace_sim::EnvConfig::default();
+            let report = tokio::task::block_in_place(|| -> anyhow::Result<_> {
+                let mut report = bench::sim::run(episodes, &env);
+                if policy.join("config.json").exists() {
+                    let model =
+                        verispace_nn::policy::load_checkpoint(&policy, &candle_core::Device::Cpu)?;
+                    report.base_greedy_success = Some(bench::sim::policy_success(
+                        &model,
+                        policy_episodes,
+                        &env,
+                        |task, seed, ok| tracing::info!(%task, seed, ok, "base policy episode"),
+                    )?);
+                    report.base_episodes = Some(policy_episodes);
+                } else {
+                    tracing::warn!(
+                        policy = %policy.display(),
+                        "no base policy checkpoint there; its greedy success is not measured \
+                         (train one with `verispace train-policy`)"
+                    );
+                }
+                Ok(report)
+            })?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
@@ -238,6 +275,9 @@ async fn main() -> anyhow::Result<()> {
                 for (task, rate) in &report.expert_success {
                     println!("expert {task}: {:.0} % of {}", rate * 100.0, report.expert_episodes);
                 }
+                for (task, rate) in report.base_greedy_success.iter().flatten() {
+                    println!("base policy (greedy) {task}: {:.0} % of {policy_episodes}", rate * 100.0);
+                }
             }
             Ok(())
         }
@@ -246,17 +286,26 @@ async fn main() -> anyhow::Result<()> {
             episodes,
             first_seed,
             out,
+            noise,
         } => {
             let options = verispace_cli::collect::CollectOptions {
                 tasks,
                 episodes,
                 first_seed,
                 out_dir: out,
+                noise,
                 env: verispace_sim::EnvConfig::default(),
                 progress: true,
             };
             let summary = tokio::task::block_in_place(|| verispace_cli::collect::collect(&options))?;
             println!("{}", serde_json::to_string(&summary)?);
+            Ok(())
+        }
+        Command::TrainPolicy(options) => {
+            let report = tokio::task::block_in_place(|| {
+                verispace_cli::train_policy::train_policy(&options)
+            })?;
+            println!("{}", serde_json::to_string(&report)?);
             Ok(())
         }
         Command::BenchInstrument { which } => run_instrument(which).await,

@@ -13,6 +13,7 @@ fn collected_demonstrations_replay_the_expert() {
         episodes: 2,
         first_seed: 11,
         out_dir: dir.clone(),
+        noise: 0.0,
         env: EnvConfig::default(),
         progress: false,
     };

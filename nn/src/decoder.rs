@@ -34,6 +34,24 @@ pub struct DecoderConfig {
 }
 
 impl DecoderConfig {
+    /// The decoder of the project's tiny models (the base policy and the tiny verifier): 128
+    /// wide, two layers, four heads, no adapters.
+    pub fn tiny(vocab_size: usize) -> Self {
+        DecoderConfig {
+            vocab_size,
+            hidden_size: 128,
+            intermediate_size: 256,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            num_key_value_heads: 4,
+            rms_norm_eps: 1e-5,
+            rope_theta: 10000.0,
+            max_position_embeddings: 2048,
+            lora: None,
+            lora_mlp: false,
+        }
+    }
+
     fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
     }

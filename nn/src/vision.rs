@@ -1,21 +1,27 @@
-//! The CLIP vision encoder as LLaVA uses it, and LLaVA's multimodal projector.
+//! The CLIP vision encoder as LLaVA and OpenVLA-style policies use it, and LLaVA's multimodal
+//! projector.
 //!
 //! LLaVA feeds the language model the patch tokens of the *penultimate* encoder layer (Hugging
-//! Face's `hidden_states[-2]`, `vision_feature_layer = -2`), without the class token. candle's
-//! `output_hidden_states` returns the outputs of layers 1..=L followed by the pooled output,
-//! so the penultimate layer is element `L - 2` of that list, not its second-to-last element
-//! (which is layer L). The encoder is frozen in every configuration here, so its fused layer
-//! norms, which carry no gradient, are fine.
+//! Face's `hidden_states[-2]`, `vision_feature_layer = -2`), without the class token, so the
+//! encoder runs its first `L - 1` layers and never loads the last one. The tower is written here
+//! rather than taken from candle-transformers because the base policy trains it: candle's CLIP
+//! uses fused layer norms and softmax, which carry no gradient. [`Mode::Training`] uses
+//! composite operations only; [`Mode::Inference`] the fused kernels. Weight names are Hugging
+//! Face's `CLIPVisionModel` ones (`embeddings.patch_embedding`, `embeddings.class_embedding`,
+//! `embeddings.position_embedding`, `pre_layrnorm`, `encoder.layers.{i}.{self_attn.{q,k,v,out}_proj,
+//! layer_norm1, mlp.fc1, mlp.fc2, layer_norm2}`), so real CLIP checkpoints load unchanged.
 
-use candle_core::{Device, IndexOp, Module, Result, Tensor};
+use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::{linear, Linear, VarBuilder};
-use candle_transformers::models::clip::text_model::Activation;
-use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
 use serde::{Deserialize, Serialize};
+
+use crate::decoder::Mode;
 
 /// CLIP's pixel normalisation.
 const MEAN: [f32; 3] = [0.481_454_66, 0.457_827_5, 0.408_210_73];
 const STD: [f32; 3] = [0.268_629_54, 0.261_302_58, 0.275_777_1];
+/// CLIP's layer-norm epsilon.
+const LN_EPS: f32 = 1e-5;
 
 /// The vision tower's shape, in the names of a Hugging Face `CLIPVisionConfig`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -45,26 +51,113 @@ impl VisionConfig {
     pub fn grid(&self) -> usize {
         self.image_size / self.patch_size
     }
+}
 
-    fn clip(&self) -> ClipVisionConfig {
-        ClipVisionConfig {
-            embed_dim: self.hidden_size,
-            activation: Activation::QuickGelu,
-            intermediate_size: self.intermediate_size,
-            num_hidden_layers: self.num_hidden_layers,
-            num_attention_heads: self.num_attention_heads,
-            projection_dim: self.hidden_size,
-            num_channels: 3,
-            image_size: self.image_size,
-            patch_size: self.patch_size,
+struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl LayerNorm {
+    fn new(size: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(LayerNorm {
+            weight: vb.get_with_hints(size, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(size, "bias", candle_nn::Init::Const(0.0))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
+        match mode {
+            Mode::Inference => {
+                candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, LN_EPS)
+            }
+            Mode::Training => candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, LN_EPS),
         }
     }
+}
+
+struct EncoderLayer {
+    q: Linear,
+    k: Linear,
+    v: Linear,
+    out: Linear,
+    norm1: LayerNorm,
+    norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl EncoderLayer {
+    fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
+        let h = cfg.hidden_size;
+        let attn = vb.pp("self_attn");
+        Ok(EncoderLayer {
+            q: linear(h, h, attn.pp("q_proj"))?,
+            k: linear(h, h, attn.pp("k_proj"))?,
+            v: linear(h, h, attn.pp("v_proj"))?,
+            out: linear(h, h, attn.pp("out_proj"))?,
+            norm1: LayerNorm::new(h, vb.pp("layer_norm1"))?,
+            norm2: LayerNorm::new(h, vb.pp("layer_norm2"))?,
+            fc1: linear(h, cfg.intermediate_size, vb.pp("mlp").pp("fc1"))?,
+            fc2: linear(cfg.intermediate_size, h, vb.pp("mlp").pp("fc2"))?,
+        })
+    }
+
+    fn forward(&self, x: &Tensor, heads: usize, mode: Mode) -> Result<Tensor> {
+        let (b, t, h) = x.dims3()?;
+        let hd = h / heads;
+        let normed = self.norm1.forward(x, mode)?;
+        let split = |y: Tensor| y.reshape((b, t, heads, hd))?.transpose(1, 2)?.contiguous();
+        let q = split((self.q.forward(&normed)? * (hd as f64).powf(-0.5))?)?;
+        let k = split(self.k.forward(&normed)?)?;
+        let v = split(self.v.forward(&normed)?)?;
+        let scores = q.matmul(&k.t()?.contiguous()?)?;
+        let probs = match mode {
+            Mode::Inference => candle_nn::ops::softmax_last_dim(&scores)?,
+            Mode::Training => candle_nn::ops::softmax(&scores, D::Minus1)?,
+        };
+        let attn = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, t, h))?;
+        let x = (x + self.out.forward(&attn)?)?;
+        let normed = self.norm2.forward(&x, mode)?;
+        let hidden = self.fc1.forward(&normed)?;
+        // quick_gelu(x) = x * sigmoid(1.702 x), written out so that it has a backward pass.
+        let gate = ((hidden.affine(-1.702, 0.0)?.exp()? + 1.0)?).recip()?;
+        x + self.fc2.forward(&(hidden * gate)?)?
+    }
+}
+
+/// Fixed 2-D sine-cosine position embeddings for a `grid x grid` tower of width `hidden`, with
+/// a zero row for the class token first: `[grid^2 + 1, hidden]`. A tower trained from scratch
+/// starts from these instead of random ones (as MAE does), so that it knows where each patch
+/// is from the first step; the embeddings stay trainable.
+pub fn sincos_position_embeddings(grid: usize, hidden: usize, dev: &Device) -> Result<Tensor> {
+    let quarter = hidden / 4;
+    let mut rows = vec![0f32; (grid * grid + 1) * hidden];
+    for y in 0..grid {
+        for x in 0..grid {
+            let row = &mut rows[(1 + y * grid + x) * hidden..][..hidden];
+            for (axis, pos) in [(0, y as f32), (1, x as f32)] {
+                for i in 0..quarter {
+                    let freq = 1.0 / 10000f32.powf(i as f32 / quarter.max(1) as f32);
+                    row[axis * 2 * quarter + i] = (pos * freq).sin();
+                    row[axis * 2 * quarter + quarter + i] = (pos * freq).cos();
+                }
+            }
+        }
+    }
+    Tensor::from_vec(rows, (grid * grid + 1, hidden), dev)
 }
 
 /// The vision tower (weights under `vision_model.` in a CLIP checkpoint).
 pub struct VisionEncoder {
     cfg: VisionConfig,
-    vit: ClipVisionTransformer,
+    /// `embeddings.patch_embedding.weight`, `[hidden, 3, p, p]`, flattened to
+    /// `[hidden, 3 p p]` so that patch embedding is one matmul.
+    patch: Tensor,
+    class: Tensor,
+    positions: Tensor,
+    pre_norm: LayerNorm,
+    layers: Vec<EncoderLayer>,
 }
 
 impl VisionEncoder {
@@ -75,12 +168,31 @@ impl VisionEncoder {
                 "the vision tower needs at least 2 layers to have a penultimate one"
             );
         }
-        // candle substitutes a random, unsaved class embedding when the checkpoint lacks one;
-        // asking for it here makes a missing tensor an error and a fresh one part of the VarMap.
-        vb.pp("embeddings")
-            .get(cfg.hidden_size, "class_embedding")?;
-        let vit = ClipVisionTransformer::new(vb, &cfg.clip())?;
-        Ok(VisionEncoder { cfg, vit })
+        let (h, p) = (cfg.hidden_size, cfg.patch_size);
+        let emb = vb.pp("embeddings");
+        let patch = emb
+            .pp("patch_embedding")
+            .get_with_hints((h, 3, p, p), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?
+            .reshape((h, 3 * p * p))?;
+        let class = emb.get_with_hints(h, "class_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        let positions = emb.pp("position_embedding").get_with_hints(
+            (cfg.grid() * cfg.grid() + 1, h),
+            "weight",
+            candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 },
+        )?;
+        let pre_norm = LayerNorm::new(h, vb.pp("pre_layrnorm"))?;
+        // The last layer's output is never used (LLaVA reads the penultimate one).
+        let layers = (0..cfg.num_hidden_layers - 1)
+            .map(|i| EncoderLayer::new(&cfg, vb.pp("encoder").pp("layers").pp(i)))
+            .collect::<Result<_>>()?;
+        Ok(VisionEncoder {
+            cfg,
+            patch,
+            class,
+            positions,
+            pre_norm,
+            layers,
+        })
     }
 
     pub fn config(&self) -> &VisionConfig {
@@ -119,11 +231,33 @@ impl VisionEncoder {
         Tensor::from_vec(out, (1, 3, s, s), dev)
     }
 
-    /// Patch tokens of the penultimate layer, class token dropped: `[batch, grid^2, hidden]`.
+    /// Patch tokens of the penultimate layer, class token dropped: `[batch, grid^2, hidden]`,
+    /// with the fused inference kernels.
     pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
-        let states = self.vit.output_hidden_states(pixels)?;
-        let penultimate = &states[self.cfg.num_hidden_layers - 2];
-        penultimate.i((.., 1.., ..))?.contiguous()
+        self.forward_mode(pixels, Mode::Inference)
+    }
+
+    /// [`Self::forward`] in the given mode; [`Mode::Training`] keeps gradients.
+    pub fn forward_mode(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
+        let (b, c, s, _) = pixels.dims4()?;
+        let (p, g, h) = (self.cfg.patch_size, self.cfg.grid(), self.cfg.hidden_size);
+        // [b, c, g, p, g, p] -> [b, g, g, c, p, p]: each row one patch, in the conv weight's
+        // (channel, y, x) order.
+        let patches = pixels
+            .narrow(2, 0, g * p)?
+            .narrow(3, 0, g * p)?
+            .reshape((b, c, g, p, g, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((b * g * g, c * p * p))?;
+        debug_assert!(s >= g * p);
+        let embedded = patches.matmul(&self.patch.t()?)?.reshape((b, g * g, h))?;
+        let class = self.class.reshape((1, 1, h))?.repeat((b, 1, 1))?;
+        let x = Tensor::cat(&[&class, &embedded], 1)?.broadcast_add(&self.positions.unsqueeze(0)?)?;
+        let mut x = self.pre_norm.forward(&x, mode)?;
+        for layer in &self.layers {
+            x = layer.forward(&x, self.cfg.num_attention_heads, mode)?;
+        }
+        x.narrow(1, 1, g * g)?.contiguous()
     }
 }
 
@@ -152,8 +286,10 @@ impl Module for Projector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::DType;
+    use candle_core::{DType, IndexOp};
     use candle_nn::VarMap;
+    use candle_transformers::models::clip::text_model::Activation;
+    use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
 
     const DTYPE: DType = DType::F32;
 
@@ -168,29 +304,67 @@ mod tests {
         }
     }
 
+    /// candle-transformers' CLIP tower of the same shape, the reference implementation.
+    fn reference(cfg: &VisionConfig, vb: VarBuilder) -> ClipVisionTransformer {
+        let c = ClipVisionConfig {
+            embed_dim: cfg.hidden_size,
+            activation: Activation::QuickGelu,
+            intermediate_size: cfg.intermediate_size,
+            num_hidden_layers: cfg.num_hidden_layers,
+            num_attention_heads: cfg.num_attention_heads,
+            projection_dim: cfg.hidden_size,
+            num_channels: 3,
+            image_size: cfg.image_size,
+            patch_size: cfg.patch_size,
+        };
+        ClipVisionTransformer::new(vb, &c).unwrap()
+    }
+
     #[test]
-    fn features_come_from_the_penultimate_layer_without_the_class_token() {
+    fn features_match_candle_clip_at_the_penultimate_layer_in_both_modes() {
         let dev = Device::Cpu;
         let vm = VarMap::new();
-        let three = VisionEncoder::new(cfg(3), VarBuilder::from_varmap(&vm, DTYPE, &dev)).unwrap();
-        // A two-layer tower on the same weights: its last layer is the three-layer tower's
-        // penultimate one.
-        let two =
-            ClipVisionTransformer::new(VarBuilder::from_varmap(&vm, DTYPE, &dev), &cfg(2).clip())
-                .unwrap();
+        let ours = VisionEncoder::new(cfg(3), VarBuilder::from_varmap(&vm, DTYPE, &dev)).unwrap();
+        // candle's three-layer tower on the same weights (it adds the third layer and the
+        // post-layernorm to the VarMap).
+        let theirs = reference(&cfg(3), VarBuilder::from_varmap(&vm, DTYPE, &dev));
         let rgb: Vec<u8> = (0..40 * 30 * 3).map(|i| (i * 37 % 256) as u8).collect();
-        let px = three.preprocess(&rgb, 40, 30, &dev).unwrap();
-        let got = three.forward(&px).unwrap();
-        assert_eq!(got.dims(), &[1, 16, 16]);
-        let states = two.output_hidden_states(&px).unwrap();
-        let want = states[1].i((.., 1.., ..)).unwrap();
-        let diff = crate::max_abs_diff(&got, &want);
-        assert!(diff < 1e-5, "{diff}");
-        let last = three.vit.output_hidden_states(&px).unwrap()[2]
-            .i((.., 1.., ..))
+        let px = ours.preprocess(&rgb, 40, 30, &dev).unwrap();
+        let states = theirs.output_hidden_states(&px).unwrap();
+        let penultimate = states[1].i((.., 1.., ..)).unwrap();
+        let last = states[2].i((.., 1.., ..)).unwrap();
+        for mode in [Mode::Inference, Mode::Training] {
+            let got = ours.forward_mode(&px, mode).unwrap();
+            assert_eq!(got.dims(), &[1, 16, 16]);
+            let diff = crate::max_abs_diff(&got, &penultimate);
+            assert!(diff < 1e-4, "{mode:?}: {diff}");
+            let diff = crate::max_abs_diff(&got, &last);
+            assert!(diff > 1e-3, "the last layer is not what LLaVA uses");
+        }
+    }
+
+    #[test]
+    fn training_mode_reaches_every_tower_weight() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let enc = VisionEncoder::new(cfg(3), VarBuilder::from_varmap(&vm, DTYPE, &dev)).unwrap();
+        let rgb: Vec<u8> = (0..32 * 32 * 3).map(|i| (i * 91 % 256) as u8).collect();
+        let px = enc.preprocess(&rgb, 32, 32, &dev).unwrap();
+        let loss = enc
+            .forward_mode(&px, Mode::Training)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .sum_all()
             .unwrap();
-        let diff = crate::max_abs_diff(&got, &last);
-        assert!(diff > 1e-3, "the last layer is not what LLaVA uses");
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        assert!(!data.is_empty());
+        for (name, var) in data.iter() {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(norm > 0.0, "{name}: zero gradient");
+        }
     }
 
     #[test]

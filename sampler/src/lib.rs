@@ -1,12 +1,14 @@
 //! The sampler process: a zenoh queryable that proposes `k` candidate actions for an
 //! observation, with `k` and the temperature chosen per request.
 //!
-//! The policy is a [`Policy`]: an OpenVLA REST deployment ([`openvla`]), optionally wrapped in
-//! RoboMonkey-style Gaussian augmentation ([`augment`]). The sampler receives observations from
+//! The policy is a [`Policy`]: an OpenVLA REST deployment ([`openvla`]) or the project's own
+//! base policy in-process ([`native`]), optionally wrapped in RoboMonkey-style Gaussian
+//! augmentation ([`augment`]). The sampler receives observations from
 //! the robots' own publications (see `verispace_common::observation_cache`); requests carry only
 //! the robot, the step, `k` and the temperature.
 
 pub mod augment;
+pub mod native;
 pub mod openvla;
 pub mod policy;
 
@@ -28,17 +30,27 @@ use verispace_common::{keys, telemetry, validate, Limits, Observation};
 pub use policy::{Policy, PolicyError, Proposal};
 
 /// Which backend serves the proposals.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "backend", rename_all = "kebab-case", deny_unknown_fields)]
-pub enum PolicyConfig {
-    /// A running OpenVLA REST server.
-    Openvla(openvla::OpenVlaConfig),
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Backend {
+    /// A running OpenVLA REST server (`[policy.openvla]`).
+    #[default]
+    Openvla,
+    /// The project's own base policy, loaded from a checkpoint (`[policy.native]`).
+    Native,
 }
 
-impl Default for PolicyConfig {
-    fn default() -> Self {
-        PolicyConfig::Openvla(openvla::OpenVlaConfig::default())
-    }
+/// The policy backend and the settings of each. Every backend has its own table, so that the
+/// defaults of one never leak into another's when configuration layers are merged.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// The backend that serves: `"openvla"` or `"native"`.
+    pub backend: Backend,
+    /// Settings of the OpenVLA REST backend.
+    pub openvla: openvla::OpenVlaConfig,
+    /// Settings of the native backend.
+    pub native: native::NativeConfig,
 }
 
 /// The sampler's configuration.
@@ -113,17 +125,23 @@ pub enum SamplerError {
 
 /// Builds the policy the configuration describes.
 pub fn build_policy(config: &Config) -> Result<Arc<dyn Policy>, SamplerError> {
-    let backend = match &config.policy {
-        PolicyConfig::Openvla(c) => {
-            openvla::OpenVla::new(c.clone()).map_err(|e| SamplerError::Config(e.to_string()))?
-        }
+    let policy = &config.policy;
+    let backend = match policy.backend {
+        Backend::Openvla => Box::new(
+            openvla::OpenVla::new(policy.openvla.clone())
+                .map_err(|e| SamplerError::Config(e.to_string()))?,
+        ) as Box<dyn Policy>,
+        Backend::Native => Box::new(
+            native::NativePolicy::new(&policy.native)
+                .map_err(|e| SamplerError::Config(e.to_string()))?,
+        ),
     };
     Ok(match &config.augmentation {
         Some(a) => Arc::new(
             augment::Augmented::new(backend, a.clone())
                 .map_err(|e| SamplerError::Config(e.to_string()))?,
         ),
-        None => Arc::new(backend),
+        None => Arc::from(backend),
     })
 }
 

@@ -37,3 +37,19 @@ pub trait Policy: Send + Sync + 'static {
         temperature: f32,
     ) -> BoxFuture<'a, Result<Proposal, PolicyError>>;
 }
+
+/// A boxed policy is a policy, so wrappers such as the augmentation take any backend.
+impl Policy for Box<dyn Policy> {
+    fn name(&self) -> &str {
+        (**self).name()
+    }
+
+    fn propose<'a>(
+        &'a self,
+        obs: &'a Observation,
+        k: usize,
+        temperature: f32,
+    ) -> BoxFuture<'a, Result<Proposal, PolicyError>> {
+        (**self).propose(obs, k, temperature)
+    }
+}

@@ -11,7 +11,7 @@ fn reads_a_config_file_and_environment_overrides() {
     let file = dir.join("sampler.toml");
     std::fs::write(
         &file,
-        "id = \"from-file\"\n[policy]\nbackend = \"openvla\"\nurl = \"http://10.1.2.3:8000\"\n",
+        "id = \"from-file\"\n[policy]\nbackend = \"native\"\n[policy.openvla]\nurl = \"http://10.1.2.3:8000\"\n",
     )
     .unwrap();
     let out = Command::new(BIN)
@@ -26,7 +26,10 @@ fn reads_a_config_file_and_environment_overrides() {
     );
     let text = String::from_utf8(out.stdout).unwrap();
     assert!(
-        text.contains(r#"id = "from-file""#) && text.contains("http://10.1.2.3:8000"),
+        text.contains(r#"id = "from-file""#)
+            && text.contains("http://10.1.2.3:8000")
+            && text.contains(r#"backend = "native""#)
+            && text.contains(r#"checkpoint = "models/policy""#),
         "{text}"
     );
     assert!(text.contains("cache_steps = 9"), "{text}");

@@ -2,25 +2,33 @@
 //!
 //! It is a pure function of the current state (no hidden phase variable), so every
 //! demonstration step's action is explained by what the step's image shows, which is what
-//! behaviour cloning needs: above the source, align and descend; close; lift; carry over the
-//! target; descend; open; back off.
+//! behaviour cloning needs. Its motions are smooth funnels rather than phases with sharp
+//! switches: the height it aims for falls in proportion to the remaining horizontal distance
+//! to the grasp or release point, so a small position error gives a small change of action.
+//! Above the source it aligns and descends, closes, lifts, carries over the target,
+//! descends, opens and backs off upwards.
 
 use nalgebra::Vector3;
 use verispace_common::Action;
 
 use crate::objects::GraspSymmetry;
-use crate::world::{wrap, Role, World, MAX_STEP_ROTATION};
+use crate::world::{wrap, Role, World, MAX_STEP_ROTATION, WORKSPACE_MIN};
 
 /// Largest translation the expert commands per step on each axis, metres.
 const STEP: f32 = 0.03;
 /// Clearance above everything while travelling, metres.
 const CLEARANCE: f32 = 0.08;
-/// How close in xy the gripper must be before it descends, metres.
-const XY_READY: f32 = 0.006;
-/// How close in yaw, radians.
-const YAW_READY: f32 = 0.06;
-/// How close in height to the grasp or release point before acting, metres.
-const Z_READY: f32 = 0.006;
+/// Height of the funnel per metre of horizontal distance: the target height rises this fast
+/// with the distance still to go.
+const FUNNEL_SLOPE: f32 = 2.5;
+/// How close in xy the gripper must be to close or open, metres.
+const XY_READY: f32 = 0.01;
+/// How close in yaw to close, radians.
+const YAW_READY: f32 = 0.15;
+/// How close in height to the grasp or release point to close or open, metres.
+const Z_READY: f32 = 0.01;
+/// Fraction of the yaw error corrected per step.
+const YAW_GAIN: f32 = 0.6;
 
 /// The expert's action for the world's current state.
 pub fn act(world: &World) -> Action {
@@ -38,20 +46,21 @@ pub fn act(world: &World) -> Action {
     let open = world.gripper_opening() >= 0.5;
 
     // Level the gripper if anything tilted it.
-    let level = [-roll, -pitch];
     let cmd = |goal: Vector3<f32>, yaw_goal: f32, gripper: f32| {
         let d = goal - p;
         Action([
             d.x.clamp(-STEP, STEP),
             d.y.clamp(-STEP, STEP),
             d.z.clamp(-STEP, STEP),
-            level[0].clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
-            level[1].clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
-            (yaw_goal - ee_yaw).clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
+            (-roll).clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
+            (-pitch).clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
+            (YAW_GAIN * (yaw_goal - ee_yaw)).clamp(-MAX_STEP_ROTATION, MAX_STEP_ROTATION),
             gripper,
         ])
     };
     let travel_z = highest_top(world) + CLEARANCE;
+    // The height to aim for at horizontal distance `d` from a point at height `z0`.
+    let funnel = |z0: f32, d: f32| z0 + (FUNNEL_SLOPE * d).min((travel_z - z0).max(CLEARANCE));
 
     if world.source_on_target() {
         // Done: back off upwards with the gripper open.
@@ -60,20 +69,15 @@ pub fn act(world: &World) -> Action {
 
     if world.held() == Some(s) {
         let place_z = tgt.translation.z + tgt_spec.support_height + src_spec.rest_height + 0.01;
-        let over = Vector3::new(tgt.translation.x, tgt.translation.y, 0.0);
-        let xy_err = (over - Vector3::new(p.x, p.y, 0.0)).norm();
-        if xy_err > XY_READY * 2.0 {
-            // Lift first, then carry at travel height.
-            let z = travel_z.max(place_z + CLEARANCE);
-            if p.z < z - 0.02 {
-                return cmd(Vector3::new(p.x, p.y, z), ee_yaw, 0.0);
-            }
-            return cmd(Vector3::new(over.x, over.y, z), ee_yaw, 0.0);
+        let xy_err = (tgt.translation.vector - p).xy().norm();
+        let z_goal = funnel(place_z, xy_err);
+        // Lift clear before travelling, so the held object is not dragged through others.
+        if p.z < z_goal - 0.03 {
+            return cmd(Vector3::new(p.x, p.y, z_goal), ee_yaw, 0.0);
         }
-        if p.z > place_z + Z_READY {
-            return cmd(Vector3::new(over.x, over.y, place_z), ee_yaw, 0.0);
-        }
-        return cmd(Vector3::new(over.x, over.y, p.z), ee_yaw, 1.0);
+        let ready = xy_err <= XY_READY && p.z <= place_z + Z_READY;
+        let goal = Vector3::new(tgt.translation.x, tgt.translation.y, z_goal);
+        return cmd(goal, ee_yaw, if ready { 1.0 } else { 0.0 });
     }
 
     // Not holding the source: open if closed (on nothing, or on the wrong object), rising.
@@ -87,37 +91,14 @@ pub fn act(world: &World) -> Action {
         GraspSymmetry::Elongated => ee_yaw + wrap(src_yaw - ee_yaw, std::f32::consts::PI),
         GraspSymmetry::Square => ee_yaw + wrap(src_yaw - ee_yaw, std::f32::consts::FRAC_PI_2),
     };
-    let grasp_z = src.translation.z.max(crate::world::WORKSPACE_MIN[2]);
-    let xy_err = ((src.translation.vector - p).xy()).norm();
+    let grasp_z = src.translation.z.max(WORKSPACE_MIN[2]);
+    let xy_err = (src.translation.vector - p).xy().norm();
     let yaw_err = (yaw_goal - ee_yaw).abs();
-    if xy_err > XY_READY || yaw_err > YAW_READY {
-        // Approach from above; only go down once roughly over the source.
-        let z = if xy_err > 0.03 {
-            travel_z.max(grasp_z + CLEARANCE)
-        } else {
-            p.z.max(grasp_z)
-        };
-        if p.z < z - 0.02 && xy_err > 0.03 {
-            return cmd(Vector3::new(p.x, p.y, z), yaw_goal, 1.0);
-        }
-        return cmd(
-            Vector3::new(src.translation.x, src.translation.y, z),
-            yaw_goal,
-            1.0,
-        );
-    }
-    if p.z > grasp_z + Z_READY {
-        return cmd(
-            Vector3::new(src.translation.x, src.translation.y, grasp_z),
-            yaw_goal,
-            1.0,
-        );
-    }
-    cmd(
-        Vector3::new(src.translation.x, src.translation.y, grasp_z),
-        yaw_goal,
-        0.0,
-    )
+    // Misalignment in yaw keeps the gripper a little higher, as distance does.
+    let z_goal = funnel(grasp_z, xy_err + 0.05 * yaw_err);
+    let ready = xy_err <= XY_READY && yaw_err <= YAW_READY && p.z <= grasp_z + Z_READY;
+    let goal = Vector3::new(src.translation.x, src.translation.y, z_goal);
+    cmd(goal, yaw_goal, if ready { 0.0 } else { 1.0 })
 }
 
 /// The height of the highest point of any object or pedestal, the held object aside.

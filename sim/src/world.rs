@@ -467,66 +467,53 @@ impl World {
             .collect()
     }
 
-    /// Applies the collision policy to this physics step's contacts.
+    /// Applies the collision policy to this physics step's contacts: first the gripper's, then
+    /// the held object's.
     fn resolve_contacts(&mut self) -> Option<Contact> {
         let held = self.held.as_ref().map(|h| h.object);
         let source = self.objects.iter().position(|o| o.role == Role::Source);
         let target = self.objects.iter().position(|o| o.role == Role::Target);
-        let mut outcome = None;
-        for c in self.gripper_colliders {
-            for (other, depth) in self.active_contacts(c) {
-                let harmless = match other {
-                    Owner::Object(i) => Some(i) == held || Some(i) == source,
-                    Owner::Gripper => true,
-                    Owner::Table | Owner::Pedestal => depth < PRESSED_DEPTH,
-                };
-                if harmless {
-                    continue;
-                }
-                self.collisions += 1;
-                match (self.config.collision, other) {
-                    (CollisionPolicy::Fail, _) => {
-                        return Some(Contact::Failed(format!(
-                            "gripper collided with {}",
-                            self.owner_name(other)
-                        )))
-                    }
-                    (CollisionPolicy::Knock, Owner::Table | Owner::Pedestal) => {
-                        outcome = Some(Contact::Blocked)
-                    }
-                    (CollisionPolicy::Knock, _) => {}
-                }
-            }
-        }
+        let mut groups = vec![(None, self.gripper_colliders.to_vec())];
         if let Some(h) = held {
-            let colliders = self.objects[h].colliders.clone();
+            groups.push((Some(h), self.objects[h].colliders.clone()));
+        }
+        let mut outcome = None;
+        for (holding, colliders) in groups {
             for c in colliders {
                 for (other, depth) in self.active_contacts(c) {
-                    // An object lifted off the table still touches it for a moment; only one
-                    // pressed into a fixed surface counts.
-                    let harmless = match other {
-                        Owner::Object(i) => Some(i) == target,
-                        Owner::Gripper => true,
-                        Owner::Table | Owner::Pedestal => depth < PRESSED_DEPTH,
+                    // The fingers may touch the object they are about to grasp or hold, and a
+                    // held object its target. Anything lifted off the table still touches it
+                    // for a moment, so only a contact pressed into a fixed surface counts.
+                    let harmless = match (holding, other) {
+                        (_, Owner::Gripper) => true,
+                        (None, Owner::Object(i)) => Some(i) == held || Some(i) == source,
+                        (Some(_), Owner::Object(i)) => Some(i) == target,
+                        (_, Owner::Table | Owner::Pedestal) => depth < PRESSED_DEPTH,
                     };
                     if harmless {
                         continue;
                     }
                     self.collisions += 1;
-                    match (self.config.collision, other) {
-                        (CollisionPolicy::Fail, _) => {
+                    let who = match holding {
+                        Some(h) => format!("held {}", self.objects[h].spec.name),
+                        None => "gripper".to_string(),
+                    };
+                    match (self.config.collision, other, holding) {
+                        (CollisionPolicy::Fail, _, _) => {
                             return Some(Contact::Failed(format!(
-                                "held {} collided with {}",
-                                self.objects[h].spec.name,
+                                "{who} collided with {}",
                                 self.owner_name(other)
                             )))
                         }
-                        (CollisionPolicy::Knock, Owner::Table | Owner::Pedestal) => {
+                        (CollisionPolicy::Knock, Owner::Table | Owner::Pedestal, None) => {
+                            outcome = Some(Contact::Blocked)
+                        }
+                        (CollisionPolicy::Knock, Owner::Table | Owner::Pedestal, Some(_)) => {
                             // Pressed into a fixed surface, the object slips out of the fingers.
                             self.release();
                             return outcome;
                         }
-                        (CollisionPolicy::Knock, _) => {}
+                        (CollisionPolicy::Knock, _, _) => {}
                     }
                 }
             }

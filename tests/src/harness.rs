@@ -292,6 +292,20 @@ impl Fabric {
         self.replicas.push(p);
     }
 
+    /// Starts the product `verispace-sampler` binary with `--set` overrides (e.g. its policy
+    /// backend).
+    pub async fn start_sampler(&mut self, id: &str, sets: &[String]) {
+        let http = free_http_addr();
+        let mut args = self.args(http, &["--set".into(), format!(r#"id="{id}""#)]);
+        for s in sets {
+            args.push("--set".into());
+            args.push(s.clone());
+        }
+        let mut p = Spawned::start(id, &workspace_bin("verispace-sampler"), &args, http);
+        wait_ready(&mut p, START_TIMEOUT).await;
+        self.samplers.push(p);
+    }
+
     /// Waits until the coordinator is ready (a sampler and a replica are live).
     pub async fn wait_coordinator(&mut self) {
         wait_ready(

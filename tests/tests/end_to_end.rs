@@ -110,7 +110,7 @@ async fn openvla_backend_with_augmentation() {
         format!(r#"http_addr="{http}""#),
         r#"id="openvla-sampler""#.to_string(),
         format!(
-            r#"policy={{backend="openvla",url="http://{}"}}"#,
+            r#"policy={{backend="openvla",openvla={{url="http://{}"}}}}"#,
             server.addr
         ),
         "augmentation={initial_samples=5,seed=11}".to_string(),

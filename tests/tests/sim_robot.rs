@@ -1,7 +1,14 @@
 //! The simulated robot driving the real fabric over zenoh: every step's action comes back
-//! from the coordinator and moves the simulated arm.
+//! from the coordinator and moves the simulated arm, with a scripted sampler and with the real
+//! sampler serving the native base policy.
 
 use std::time::Duration;
+
+use candle_core::{DType, Device};
+use candle_nn::{VarBuilder, VarMap};
+use verispace_nn::action_tokenizer::ActionStats;
+use verispace_nn::policy::{self, BasePolicy, PolicyConfig};
+use verispace_nn::text::TextTokenizer;
 
 use verispace_sim::robot::FabricRobot;
 use verispace_sim::world::{MAX_STEP_TRANSLATION, WORKSPACE_MAX, WORKSPACE_MIN};
@@ -47,4 +54,50 @@ async fn the_simulator_steps_through_the_fabric() {
             }
         }
     }
+}
+
+/// A freshly initialised tiny base policy, saved where the sampler can load it.
+fn random_policy_checkpoint(dir: &std::path::Path) {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let text = TextTokenizer::from_file(&root.join("models/tiny/tokenizer.json"), true).unwrap();
+    let stats = ActionStats {
+        q01: [-0.03, -0.03, -0.03, -0.01, -0.01, -0.25, 0.0],
+        q99: [0.03, 0.03, 0.03, 0.01, 0.01, 0.25, 1.0],
+        mask: [true, true, true, true, true, true, false],
+    };
+    let cfg = PolicyConfig::tiny(text.vocab_size(), stats);
+    let vm = VarMap::new();
+    BasePolicy::new(cfg.clone(), text.clone(), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    policy::save_checkpoint(dir, &cfg, &text, &vm).unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_sampler_serves_the_native_base_policy_to_the_simulator() {
+    let dir = std::env::temp_dir().join(format!("verispace-native-policy-{}", std::process::id()));
+    random_policy_checkpoint(&dir);
+    let mut fabric = Fabric::new().await;
+    fabric
+        .start_sampler(
+            "sampler-native",
+            &[
+                r#"policy.backend="native""#.to_string(),
+                format!(r#"policy.native.checkpoint="{}""#, dir.display()),
+            ],
+        )
+        .await;
+    fabric.start_test_replica("replica-0", 1.0, 0.2).await;
+    fabric.start_coordinator(&["k=4", "temperature=1.0"]).await;
+    fabric.wait_coordinator().await;
+
+    let robot = FabricRobot::connect(&fabric.router.session, "sim-8").await.unwrap();
+    let mut episode = Episode::new(Task::Spoon, Variant::Nominal, 3, &EnvConfig::default());
+    let mut seen = std::collections::HashSet::new();
+    for _ in 0..3 {
+        let reply = robot.step(&episode, Duration::from_secs(20)).await.unwrap();
+        assert!(reply.msg.verified && !reply.msg.flags.fallback, "{:?}", reply.msg);
+        seen.insert(reply.action.0.map(f32::to_bits));
+        episode.step(&reply.action);
+    }
+    assert!(seen.len() > 1, "sampled actions at temperature 1 vary from step to step");
+    std::fs::remove_dir_all(&dir).ok();
 }

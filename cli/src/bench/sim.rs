@@ -1,14 +1,22 @@
-//! The simulator's speed and the scripted expert's success.
+//! The simulator's speed, the scripted expert's success and the base policy's.
 //!
 //! Rendering and physics are timed separately on this thread (the renderer is
 //! single-threaded, so this is "one core"). The expert runs every task over the given seeds
-//! under the nominal variant, the way `verispace collect` runs it.
+//! under the nominal variant, the way `verispace collect` runs it. The base policy runs
+//! greedily (temperature 0, one sample per step) in-process on evaluation seeds, which
+//! `verispace collect` never uses.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
+use rand::rngs::StdRng;
+use rand::SeedableRng;
 use serde::Serialize;
+use verispace_nn::policy::BasePolicy;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
+
+/// First seed of the base policy's evaluation episodes (the robot's default too).
+pub const EVAL_FIRST_SEED: u64 = 1_000_000;
 
 /// What `verispace bench sim` measures.
 #[derive(Clone, Debug, Serialize)]
@@ -26,6 +34,41 @@ pub struct SimReport {
     pub expert_episodes: usize,
     /// The expert's success rate per task.
     pub expert_success: BTreeMap<String, f64>,
+    /// Episodes per task behind `base_greedy_success`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_episodes: Option<usize>,
+    /// The base policy's greedy success rate per task, when a policy checkpoint was given.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_greedy_success: Option<BTreeMap<String, f64>>,
+}
+
+/// The success rate per task of `policy` acting greedily, over `episodes` seeds per task from
+/// [`EVAL_FIRST_SEED`].
+pub fn policy_success(
+    policy: &BasePolicy,
+    episodes: usize,
+    config: &EnvConfig,
+    mut on_episode: impl FnMut(Task, u64, bool),
+) -> anyhow::Result<BTreeMap<String, f64>> {
+    let mut rng = StdRng::seed_from_u64(0);
+    let mut out = BTreeMap::new();
+    for task in Task::ALL {
+        let mut successes = 0;
+        for i in 0..episodes as u64 {
+            let seed = EVAL_FIRST_SEED + i;
+            let mut episode = Episode::new(task, Variant::Nominal, seed, config);
+            while !episode.done() {
+                let frame = episode.render();
+                let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                let action = policy.sample(&input, 1, 0.0, &mut rng)?[0];
+                episode.step(&action);
+            }
+            successes += episode.success() as usize;
+            on_episode(task, seed, episode.success());
+        }
+        out.insert(task.slug().to_string(), successes as f64 / episodes.max(1) as f64);
+    }
+    Ok(out)
 }
 
 /// Runs the benchmark with `episodes` expert episodes per task (seeds 0..episodes).
@@ -66,5 +109,7 @@ pub fn run(episodes: usize, config: &EnvConfig) -> SimReport {
         control_steps_per_s: control_steps as f64 / loop_started.elapsed().as_secs_f64(),
         expert_episodes: episodes,
         expert_success,
+        base_episodes: None,
+        base_greedy_success: None,
     }
 }

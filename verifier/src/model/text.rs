@@ -1,99 +1,14 @@
-//! Text tokenization: Hugging Face `tokenizers` with a `tokenizer.json`, and the tiny
-//! configuration's own tokenizer, a byte-level BPE that this project trains on the prompt
-//! template and the task vocabulary, with 256 action tokens as the last ids.
-//!
-//! The action tokens are added after the BPE vocabulary, so `vocab_size - 256 ..
-//! vocab_size` are exactly the ids [`verispace_nn::action_tokenizer`] writes, as the last 256
-//! ids of Llama's vocabulary are for OpenVLA.
-
-use std::path::Path;
+//! The tiny configuration's own tokenizer: a byte-level BPE that this project trains on the
+//! prompt template and the task vocabulary, with the 256 action tokens as the last ids (see
+//! [`verispace_nn::text`], where the tokenizer type itself lives).
 
 use tokenizers::models::bpe::{BpeTrainerBuilder, BPE};
 use tokenizers::pre_tokenizers::byte_level::ByteLevel;
 use tokenizers::{AddedToken, NormalizerWrapper, Tokenizer, TokenizerBuilder, TokenizerImpl};
 use verispace_nn::action_tokenizer::BINS;
+pub use verispace_nn::text::{action_token_name, TextError, TextTokenizer};
 
 use super::prompt::{self, Layout, Reasoning, Segment};
-
-/// Why a tokenizer could not be built, loaded or used.
-#[derive(Debug, thiserror::Error)]
-pub enum TextError {
-    #[error("tokenizer {path}: {message}")]
-    Load { path: String, message: String },
-    #[error("building the tokenizer: {0}")]
-    Build(String),
-    #[error("tokenizer: {0}")]
-    Encode(String),
-    #[error("the tokenizer's last {BINS} ids must be action tokens; id {id} is {token:?}")]
-    NoActionTokens { id: u32, token: Option<String> },
-}
-
-/// The name of action token `b` (bin index from the end: `vocab - 1 - b` is its id).
-pub fn action_token_name(i: usize) -> String {
-    format!("<act_{i}>")
-}
-
-/// A text tokenizer whose vocabulary ends with the action tokens.
-#[derive(Clone)]
-pub struct TextTokenizer {
-    inner: Tokenizer,
-    vocab_size: usize,
-}
-
-impl TextTokenizer {
-    /// Loads a `tokenizer.json`. For checkpoints whose tokenizer carries no action tokens
-    /// (Llama's, where OpenVLA reuses the last 256 ordinary ids), pass `require_action_tokens
-    /// = false`.
-    pub fn from_file(path: &Path, require_action_tokens: bool) -> Result<Self, TextError> {
-        let inner = Tokenizer::from_file(path).map_err(|e| TextError::Load {
-            path: path.display().to_string(),
-            message: e.to_string(),
-        })?;
-        Self::new(inner, require_action_tokens)
-    }
-
-    fn new(inner: Tokenizer, require_action_tokens: bool) -> Result<Self, TextError> {
-        let vocab_size = inner.get_vocab_size(true);
-        if require_action_tokens {
-            for i in 0..BINS {
-                let id = (vocab_size - BINS + i) as u32;
-                let token = inner.id_to_token(id);
-                if token.as_deref() != Some(action_token_name(i).as_str()) {
-                    return Err(TextError::NoActionTokens { id, token });
-                }
-            }
-        }
-        Ok(TextTokenizer { inner, vocab_size })
-    }
-
-    pub fn vocab_size(&self) -> usize {
-        self.vocab_size
-    }
-
-    /// Token ids of `text`, without special tokens.
-    pub fn encode(&self, text: &str) -> Result<Vec<u32>, TextError> {
-        Ok(self
-            .inner
-            .encode(text, false)
-            .map_err(|e| TextError::Encode(e.to_string()))?
-            .get_ids()
-            .to_vec())
-    }
-
-    /// The text of `ids`.
-    pub fn decode(&self, ids: &[u32]) -> Result<String, TextError> {
-        self.inner
-            .decode(ids, true)
-            .map_err(|e| TextError::Encode(e.to_string()))
-    }
-
-    /// The tokenizer as `tokenizer.json` text.
-    pub fn to_json(&self) -> Result<String, TextError> {
-        self.inner
-            .to_string(true)
-            .map_err(|e| TextError::Build(e.to_string()))
-    }
-}
 
 /// BPE vocabulary of the shipped tiny tokenizer (`models/tiny/tokenizer.json`).
 pub const TINY_BPE_VOCAB: usize = 1024;
@@ -161,11 +76,13 @@ pub fn build_tiny_tokenizer(bpe_vocab: usize) -> Result<TextTokenizer, TextError
         .map(|i| AddedToken::from(action_token_name(i), true))
         .collect();
     tokenizer.add_special_tokens(actions).map_err(build)?;
-    TextTokenizer::new(tokenizer, true)
+    TextTokenizer::from_tokenizer(tokenizer, true)
 }
 
 #[cfg(test)]
 mod tests {
+    use std::path::Path;
+
     use super::*;
 
     #[test]

@@ -61,20 +61,11 @@ impl ModelConfig {
             num_attention_heads: 2,
         };
         let decoder = DecoderConfig {
-            vocab_size,
-            hidden_size: 128,
-            intermediate_size: 256,
-            num_hidden_layers: 2,
-            num_attention_heads: 4,
-            num_key_value_heads: 4,
-            rms_norm_eps: 1e-5,
-            rope_theta: 10000.0,
-            max_position_embeddings: 2048,
             lora: Some(LoraConfig {
                 rank: 16,
                 alpha: 32.0,
             }),
-            lora_mlp: false,
+            ..DecoderConfig::tiny(vocab_size)
         };
         let scene = SceneConfig {
             vision_width: vision.hidden_size,

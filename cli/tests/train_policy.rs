@@ -1,0 +1,60 @@
+//! `verispace train-policy` on a handful of demonstrations: it writes a checkpoint that loads,
+//! and `--resume` continues from the step it stopped at.
+
+use verispace_cli::collect::{collect, CollectOptions};
+use verispace_cli::train_policy::{train_policy, TrainPolicyOptions};
+use verispace_sim::{EnvConfig, Task};
+
+#[test]
+fn training_writes_checkpoints_and_resumes() {
+    let root = std::env::temp_dir().join(format!("verispace-train-policy-{}", std::process::id()));
+    let data = root.join("data");
+    collect(&CollectOptions {
+        tasks: vec![Task::Carrot, Task::Stack],
+        episodes: 3,
+        first_seed: 0,
+        out_dir: data.clone(),
+        noise: 0.0,
+        env: EnvConfig::default(),
+        progress: false,
+    })
+    .unwrap();
+    let mut options = TrainPolicyOptions {
+        data,
+        out: root.join("policy"),
+        tokenizer: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json"),
+        steps: 4,
+        batch: 2,
+        lr: 1e-3,
+        warmup: 2,
+        weight_decay: 0.0,
+        checkpoint_every: 2,
+        val_demos: 1,
+        seed: 0,
+        resume: false,
+        progress: false,
+    };
+    let report = train_policy(&options).unwrap();
+    assert_eq!(report.steps, 4);
+    assert!(report.val_samples > 0 && report.train_samples > report.val_samples);
+    assert!(report.val_loss.is_finite() && report.train_loss.is_finite());
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(options.out.join("train_state.json")).unwrap()).unwrap();
+    assert_eq!(state["step"], 4);
+    let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
+
+    // Resume to step 6: the weights change, the step count goes on from 4.
+    options.steps = 6;
+    options.resume = true;
+    train_policy(&options).unwrap();
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(options.out.join("train_state.json")).unwrap()).unwrap();
+    assert_eq!(state["step"], 6);
+    assert_ne!(before, std::fs::read(options.out.join("model.safetensors")).unwrap());
+
+    let policy = verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
+    let stats = &policy.config().action_stats;
+    assert!(stats.q01[0] < 0.0 && stats.q99[0] > 0.0, "{stats:?}");
+    assert!(!stats.mask[6], "the gripper is not normalised");
+    std::fs::remove_dir_all(&root).ok();
+}

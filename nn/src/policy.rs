@@ -1,0 +1,513 @@
+//! The base policy: an OpenVLA-shaped vision-language-action model, the stand-in for a generic
+//! VLA on a machine with no downloadable one.
+//!
+//! Like OpenVLA it sees only the RGB image and the instruction: the vision tower's patch
+//! tokens, projected to the decoder's width, then the prompt `In: What action should the robot
+//! take to {instruction}?\nOut:`, then seven action tokens decoded one at a time (256 bins per
+//! dimension, the last 256 ids of the vocabulary, [`crate::action_tokenizer`]). The prompt is
+//! padded at its front with spaces to a fixed length so that every instruction puts the action tokens at
+//! the same positions, in training and in inference alike. Decoding is restricted to the
+//! action tokens, which is what a VLA's action head amounts to.
+//!
+//! Sampling encodes the image and the prompt once and forks the KV cache for the `k`
+//! samples, so `k` samples cost one prefix and seven batched decoding steps.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::VarBuilder;
+use rand::Rng;
+use serde::{Deserialize, Serialize};
+use verispace_common::action::ACTION_DIM;
+use verispace_common::Action;
+
+use crate::action_tokenizer::{ActionStats, ActionTokenizer, BINS};
+use crate::decoder::{Decoder, DecoderConfig, KvCache, Mode};
+use crate::text::TextTokenizer;
+use crate::vision::{Projector, VisionConfig, VisionEncoder};
+
+/// The policy's shape and its action statistics (stored in the checkpoint's `config.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyConfig {
+    pub vision: VisionConfig,
+    pub decoder: DecoderConfig,
+    /// Prompt tokens after padding; longer prompts are refused.
+    pub prompt_tokens: usize,
+    pub action_stats: ActionStats,
+}
+
+impl PolicyConfig {
+    /// The small policy this project trains on the simulator's demonstrations.
+    pub fn tiny(vocab_size: usize, action_stats: ActionStats) -> Self {
+        PolicyConfig {
+            vision: VisionConfig {
+                image_size: 128,
+                patch_size: 16,
+                hidden_size: 64,
+                intermediate_size: 128,
+                num_hidden_layers: 3,
+                num_attention_heads: 2,
+            },
+            decoder: DecoderConfig::tiny(vocab_size),
+            prompt_tokens: 24,
+            action_stats,
+        }
+    }
+}
+
+/// The policy's prompt for `instruction`, OpenVLA's wording.
+pub fn prompt(instruction: &str) -> String {
+    format!("In: What action should the robot take to {instruction}?\nOut:")
+}
+
+/// Why the policy could not act.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyModelError {
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
+    #[error("instruction: its prompt is {got} tokens, the policy takes at most {limit}")]
+    PromptTooLong { got: usize, limit: usize },
+    #[error("text: {0}")]
+    Text(String),
+    #[error("actions: {0}")]
+    Actions(String),
+}
+
+/// An image and instruction, ready for the model.
+pub struct PolicyInput {
+    /// `[3, S, S]`, normalised.
+    pub pixels: Tensor,
+    /// Exactly `prompt_tokens` ids.
+    pub prompt: Vec<u32>,
+}
+
+/// A freshly initialised policy to train, with its weights: the vision tower starts from
+/// sine-cosine position embeddings (see [`crate::vision::sincos_position_embeddings`]).
+pub fn init(
+    cfg: PolicyConfig,
+    text: TextTokenizer,
+    device: &Device,
+) -> std::result::Result<(BasePolicy, candle_nn::VarMap), PolicyModelError> {
+    let mut weights = candle_nn::VarMap::new();
+    let policy = BasePolicy::new(cfg.clone(), text, VarBuilder::from_varmap(&weights, DType::F32, device))?;
+    let positions = crate::vision::sincos_position_embeddings(
+        cfg.vision.grid(),
+        cfg.vision.hidden_size,
+        device,
+    )?;
+    weights.set_one(
+        "vision_tower.vision_model.embeddings.position_embedding.weight",
+        positions,
+    )?;
+    Ok((policy, weights))
+}
+
+/// The OpenVLA-shaped base policy.
+pub struct BasePolicy {
+    cfg: PolicyConfig,
+    vision: VisionEncoder,
+    projector: Projector,
+    decoder: Decoder,
+    text: TextTokenizer,
+    actions: ActionTokenizer,
+    pad_id: u32,
+    device: Device,
+}
+
+impl BasePolicy {
+    /// Builds the policy from `vb` (a `VarMap` to train, or a checkpoint's weights).
+    pub fn new(
+        cfg: PolicyConfig,
+        text: TextTokenizer,
+        vb: VarBuilder,
+    ) -> std::result::Result<Self, PolicyModelError> {
+        if cfg.decoder.vocab_size != text.vocab_size() {
+            return Err(PolicyModelError::Text(format!(
+                "the decoder has {} ids, the tokenizer {}",
+                cfg.decoder.vocab_size,
+                text.vocab_size()
+            )));
+        }
+        let actions = ActionTokenizer::new(cfg.action_stats.clone(), cfg.decoder.vocab_size)
+            .map_err(|e| PolicyModelError::Actions(e.to_string()))?;
+        let pad_id = text.encode(" ").map_err(|e| PolicyModelError::Text(e.to_string()))?[0];
+        let device = vb.device().clone();
+        Ok(BasePolicy {
+            vision: VisionEncoder::new(cfg.vision.clone(), vb.pp("vision_tower.vision_model"))?,
+            projector: Projector::new(
+                cfg.vision.hidden_size,
+                cfg.decoder.hidden_size,
+                vb.pp("multi_modal_projector"),
+            )?,
+            decoder: Decoder::new(cfg.decoder.clone(), vb.pp("language_model"), None)?,
+            cfg,
+            text,
+            actions,
+            pad_id,
+            device,
+        })
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.cfg
+    }
+
+    pub fn action_tokenizer(&self) -> &ActionTokenizer {
+        &self.actions
+    }
+
+    pub fn text(&self) -> &TextTokenizer {
+        &self.text
+    }
+
+    /// Resizes and normalises `rgb` and tokenizes the instruction's prompt.
+    pub fn input(
+        &self,
+        rgb: &[u8],
+        width: usize,
+        height: usize,
+        instruction: &str,
+    ) -> std::result::Result<PolicyInput, PolicyModelError> {
+        let pixels = self
+            .vision
+            .preprocess(rgb, width, height, &self.device)?
+            .squeeze(0)?;
+        let mut ids = self
+            .text
+            .encode(&prompt(instruction))
+            .map_err(|e| PolicyModelError::Text(e.to_string()))?;
+        let limit = self.cfg.prompt_tokens;
+        if ids.len() > limit {
+            return Err(PolicyModelError::PromptTooLong {
+                got: ids.len(),
+                limit,
+            });
+        }
+        let mut prompt = vec![self.pad_id; limit - ids.len()];
+        prompt.append(&mut ids);
+        Ok(PolicyInput { pixels, prompt })
+    }
+
+    /// Image tokens then prompt tokens, `[batch, patches + prompt_tokens, hidden]`.
+    fn prefix(&self, inputs: &[&PolicyInput], mode: Mode) -> Result<Tensor> {
+        let pixels = Tensor::stack(&inputs.iter().map(|i| &i.pixels).collect::<Vec<_>>(), 0)?;
+        let image = self
+            .projector
+            .forward(&self.vision.forward_mode(&pixels, mode)?)?;
+        let ids: Vec<u32> = inputs.iter().flat_map(|i| i.prompt.iter().copied()).collect();
+        let ids = Tensor::from_vec(ids, (inputs.len(), self.cfg.prompt_tokens), &self.device)?;
+        Tensor::cat(&[&image, &self.decoder.embed(&ids)?], 1)
+    }
+
+    /// Teacher-forced cross-entropy of the seven action tokens of `targets` (token ids,
+    /// `[batch, 7]`), and the fraction of them predicted exactly, in training mode.
+    pub fn loss(&self, inputs: &[&PolicyInput], targets: &[[u32; ACTION_DIM]]) -> Result<(Tensor, f32)> {
+        let b = inputs.len();
+        let prefix = self.prefix(inputs, Mode::Training)?;
+        let flat: Vec<u32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
+        let ids = Tensor::from_vec(flat, (b, ACTION_DIM), &self.device)?;
+        // The first six action tokens are inputs; the prefix's last position predicts the first.
+        let embeds = Tensor::cat(&[&prefix, &self.decoder.embed(&ids.narrow(1, 0, ACTION_DIM - 1)?)?], 1)?;
+        let mut cache = self.decoder.new_cache();
+        let out = self.decoder.forward(&embeds, &mut cache, true, Mode::Training)?;
+        let logits = out.logits.expect("asked for logits");
+        let start = prefix.dim(1)? - 1;
+        let first = self.actions.first_id();
+        let action_logits = logits
+            .narrow(1, start, ACTION_DIM)?
+            .narrow(2, first, BINS)?
+            .reshape((b * ACTION_DIM, BINS))?;
+        let classes = (ids.to_dtype(DType::I64)? - first as f64)?.reshape(b * ACTION_DIM)?;
+        let loss = candle_nn::loss::cross_entropy(&action_logits, &classes)?;
+        let predicted = action_logits.argmax(D::Minus1)?.to_dtype(DType::I64)?;
+        let correct: f32 = predicted.eq(&classes)?.to_dtype(DType::F32)?.mean_all()?.to_scalar()?;
+        Ok((loss, correct))
+    }
+
+    /// `k` actions for one input, each dimension's token sampled from the policy's
+    /// distribution at `temperature` (0 is greedy: the most likely token, every time).
+    pub fn sample(
+        &self,
+        input: &PolicyInput,
+        k: usize,
+        temperature: f32,
+        rng: &mut impl Rng,
+    ) -> std::result::Result<Vec<Action>, PolicyModelError> {
+        let prefix = self.prefix(&[input], Mode::Inference)?;
+        let mut cache = self.decoder.new_cache();
+        let out = self.decoder.forward(&prefix, &mut cache, true, Mode::Inference)?;
+        let last = prefix.dim(1)? - 1;
+        let mut logits = out
+            .logits
+            .expect("asked for logits")
+            .narrow(1, last, 1)?
+            .squeeze(1)?
+            .repeat((k, 1))?;
+        let mut cache: KvCache = cache.expand(k)?;
+        let first = self.actions.first_id();
+        let mut tokens = vec![[0u32; ACTION_DIM]; k];
+        for dim in 0..ACTION_DIM {
+            let rows: Vec<Vec<f32>> = logits.narrow(1, first, BINS)?.to_vec2()?;
+            let chosen: Vec<u32> = rows
+                .iter()
+                .map(|row| (first + pick(row, temperature, rng)) as u32)
+                .collect();
+            for (t, id) in tokens.iter_mut().zip(&chosen) {
+                t[dim] = *id;
+            }
+            if dim + 1 < ACTION_DIM {
+                let ids = Tensor::from_vec(chosen, (k, 1), &self.device)?;
+                let out = self.decoder.forward(&self.decoder.embed(&ids)?, &mut cache, true, Mode::Inference)?;
+                logits = out.logits.expect("asked for logits").squeeze(1)?;
+            }
+        }
+        tokens
+            .iter()
+            .map(|t| {
+                self.actions
+                    .decode(t)
+                    .map_err(|e| PolicyModelError::Actions(e.to_string()))
+            })
+            .collect()
+    }
+}
+
+/// An index drawn from `softmax(logits / temperature)`, or the argmax at temperature 0.
+fn pick(logits: &[f32], temperature: f32, rng: &mut impl Rng) -> usize {
+    let argmax = logits
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+        .unwrap_or(0);
+    if temperature <= 0.0 {
+        return argmax;
+    }
+    let top = logits[argmax];
+    let weights: Vec<f32> = logits.iter().map(|l| ((l - top) / temperature).exp()).collect();
+    let total: f32 = weights.iter().sum();
+    let mut u = rng.random::<f32>() * total;
+    for (i, w) in weights.iter().enumerate() {
+        if u < *w {
+            return i;
+        }
+        u -= w;
+    }
+    argmax
+}
+
+/// Version of the policy checkpoint layout.
+pub const POLICY_CHECKPOINT_FORMAT: u32 = 1;
+
+/// A policy checkpoint's `config.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PolicyCheckpointConfig {
+    pub format: u32,
+    pub policy: PolicyConfig,
+}
+
+/// Why a policy checkpoint could not be written or read.
+#[derive(Debug, thiserror::Error)]
+pub enum PolicyCheckpointError {
+    #[error("policy checkpoint {path}: {message}")]
+    Io { path: std::path::PathBuf, message: String },
+    #[error("policy checkpoint {path}: format {got}, this build reads format {POLICY_CHECKPOINT_FORMAT}")]
+    Format { path: std::path::PathBuf, got: u32 },
+    #[error("policy checkpoint {path}: {source}")]
+    Model {
+        path: std::path::PathBuf,
+        source: PolicyModelError,
+    },
+}
+
+/// Writes a checkpoint directory: `config.json`, `model.safetensors` (every weight in
+/// `weights`) and `tokenizer.json`.
+pub fn save_checkpoint(
+    dir: &std::path::Path,
+    cfg: &PolicyConfig,
+    text: &TextTokenizer,
+    weights: &candle_nn::VarMap,
+) -> std::result::Result<(), PolicyCheckpointError> {
+    let io = |message: String| PolicyCheckpointError::Io {
+        path: dir.to_path_buf(),
+        message,
+    };
+    std::fs::create_dir_all(dir).map_err(|e| io(e.to_string()))?;
+    let config = PolicyCheckpointConfig {
+        format: POLICY_CHECKPOINT_FORMAT,
+        policy: cfg.clone(),
+    };
+    let json = serde_json::to_string_pretty(&config).map_err(|e| io(e.to_string()))?;
+    std::fs::write(dir.join("config.json"), json + "\n").map_err(|e| io(e.to_string()))?;
+    let tokenizer = text.to_json().map_err(|e| io(e.to_string()))?;
+    std::fs::write(dir.join("tokenizer.json"), tokenizer + "\n").map_err(|e| io(e.to_string()))?;
+    weights
+        .save(dir.join("model.safetensors"))
+        .map_err(|e| io(format!("model.safetensors: {e}")))
+}
+
+/// Reads a checkpoint's `config.json`.
+pub fn read_checkpoint_config(
+    dir: &std::path::Path,
+) -> std::result::Result<PolicyConfig, PolicyCheckpointError> {
+    let path = dir.join("config.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| PolicyCheckpointError::Io {
+        path: path.clone(),
+        message: e.to_string(),
+    })?;
+    let config: PolicyCheckpointConfig =
+        serde_json::from_str(&text).map_err(|e| PolicyCheckpointError::Io {
+            path: path.clone(),
+            message: e.to_string(),
+        })?;
+    if config.format != POLICY_CHECKPOINT_FORMAT {
+        return Err(PolicyCheckpointError::Format {
+            path,
+            got: config.format,
+        });
+    }
+    Ok(config.policy)
+}
+
+/// Loads a checkpoint directory for inference. Every tensor the model needs must be present
+/// with its shape, or the error names it.
+pub fn load_checkpoint(
+    dir: &std::path::Path,
+    device: &Device,
+) -> std::result::Result<BasePolicy, PolicyCheckpointError> {
+    let cfg = read_checkpoint_config(dir)?;
+    let model_err = |source: PolicyModelError| PolicyCheckpointError::Model {
+        path: dir.to_path_buf(),
+        source,
+    };
+    let text = TextTokenizer::from_file(&dir.join("tokenizer.json"), true)
+        .map_err(|e| model_err(PolicyModelError::Text(e.to_string())))?;
+    let weights = dir.join("model.safetensors");
+    // Safety: the file is mapped read-only and not modified while the policy is alive.
+    let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[weights], DType::F32, device) }
+        .map_err(|e| model_err(e.into()))?;
+    BasePolicy::new(cfg, text, vb).map_err(model_err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_nn::{Optimizer, VarMap};
+    use rand::rngs::StdRng;
+    use rand::SeedableRng;
+
+    fn text() -> TextTokenizer {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json");
+        TextTokenizer::from_file(&path, true).unwrap()
+    }
+
+    fn stats() -> ActionStats {
+        ActionStats {
+            q01: [-0.03, -0.03, -0.03, -0.2, -0.2, -0.25, 0.0],
+            q99: [0.03, 0.03, 0.03, 0.2, 0.2, 0.25, 1.0],
+            mask: [true, true, true, true, true, true, false],
+        }
+    }
+
+    /// A policy small enough for unit tests, with the tiny configuration's layout.
+    fn small() -> (BasePolicy, VarMap) {
+        let text = text();
+        let mut cfg = PolicyConfig::tiny(text.vocab_size(), stats());
+        cfg.vision.image_size = 32;
+        cfg.vision.patch_size = 8;
+        cfg.decoder.hidden_size = 32;
+        cfg.decoder.intermediate_size = 64;
+        let vm = VarMap::new();
+        let policy = BasePolicy::new(cfg, text, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        (policy, vm)
+    }
+
+    fn image(seed: u8) -> Vec<u8> {
+        (0..48 * 40 * 3).map(|i| ((i * 31) as u8).wrapping_add(seed)).collect()
+    }
+
+    #[test]
+    fn sampling_gives_k_actions_and_temperature_zero_is_greedy() {
+        let (policy, _vm) = small();
+        let input = policy.input(&image(0), 48, 40, "put carrot on plate").unwrap();
+        assert_eq!(input.prompt.len(), policy.config().prompt_tokens);
+        let mut rng = StdRng::seed_from_u64(1);
+        let greedy = policy.sample(&input, 5, 0.0, &mut rng).unwrap();
+        assert_eq!(greedy.len(), 5);
+        assert!(greedy.iter().all(|a| *a == greedy[0]), "greedy samples agree");
+        let again = policy.sample(&input, 1, 0.0, &mut StdRng::seed_from_u64(99)).unwrap();
+        assert_eq!(again[0], greedy[0], "greedy is repeatable whatever the seed");
+        for a in &greedy {
+            // Normalised dimensions decode into [q01, q99]; the gripper, not normalised, into
+            // the bins' own [-1, 1].
+            for d in 0..ACTION_DIM - 1 {
+                assert!(a.0[d] >= stats().q01[d] - 1e-6 && a.0[d] <= stats().q99[d] + 1e-6);
+            }
+            assert!(a.0[ACTION_DIM - 1].abs() <= 1.0);
+        }
+        let spread = |t: f32| {
+            let s = policy.sample(&input, 32, t, &mut StdRng::seed_from_u64(2)).unwrap();
+            let distinct: std::collections::HashSet<_> =
+                s.iter().map(|a| a.0.map(f32::to_bits)).collect();
+            distinct.len()
+        };
+        assert!(spread(0.1) < spread(2.0), "a higher temperature spreads the samples");
+        assert!(spread(2.0) > 16);
+    }
+
+    #[test]
+    fn a_prompt_that_does_not_fit_is_refused() {
+        let (policy, _vm) = small();
+        let long = "put the carrot ".repeat(20);
+        let err = policy.input(&image(0), 48, 40, &long).err().expect("refused");
+        assert!(matches!(err, PolicyModelError::PromptTooLong { limit: 24, .. }), "{err}");
+    }
+
+    #[test]
+    fn behaviour_cloning_reaches_every_weight_and_fits_a_batch() {
+        let (policy, vm) = small();
+        let a = policy.input(&image(0), 48, 40, "put carrot on plate").unwrap();
+        let b = policy.input(&image(90), 48, 40, "put the spoon on the towel").unwrap();
+        let targets = [
+            policy.action_tokenizer().encode(&Action([0.03, -0.01, 0.0, 0.0, 0.0, 0.1, 1.0])),
+            policy.action_tokenizer().encode(&Action([-0.02, 0.02, -0.03, 0.0, 0.0, -0.2, 0.0])),
+        ];
+        let (loss, _) = policy.loss(&[&a, &b], &targets).unwrap();
+        let grads = loss.backward().unwrap();
+        for (name, var) in vm.data().lock().unwrap().iter() {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
+            assert!(norm > 0.0, "{name}: zero gradient");
+        }
+        let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 3e-3, ..Default::default() }).unwrap();
+        let first: f32 = loss.to_scalar().unwrap();
+        let mut accuracy = 0.0;
+        for _ in 0..60 {
+            let (loss, acc) = policy.loss(&[&a, &b], &targets).unwrap();
+            opt.backward_step(&loss).unwrap();
+            accuracy = acc;
+        }
+        let (last, _) = policy.loss(&[&a, &b], &targets).unwrap();
+        let last: f32 = last.to_scalar().unwrap();
+        assert!(last < first * 0.2, "loss {first} -> {last}");
+        assert_eq!(accuracy, 1.0, "the batch is memorised");
+        let greedy = policy.sample(&a, 1, 0.0, &mut StdRng::seed_from_u64(0)).unwrap()[0];
+        assert_eq!(greedy, policy.action_tokenizer().decode(&targets[0]).unwrap());
+    }
+
+    #[test]
+    fn checkpoints_round_trip() {
+        let (policy, vm) = small();
+        let dir = std::env::temp_dir().join(format!("verispace-policy-{}", std::process::id()));
+        save_checkpoint(&dir, policy.config(), policy.text(), &vm).unwrap();
+        let back = load_checkpoint(&dir, &Device::Cpu).unwrap();
+        assert_eq!(back.config(), policy.config());
+        let input = policy.input(&image(3), 48, 40, "put carrot on plate").unwrap();
+        let mut rng = StdRng::seed_from_u64(0);
+        assert_eq!(
+            back.sample(&input, 4, 1.0, &mut rng.clone()).unwrap(),
+            policy.sample(&input, 4, 1.0, &mut rng).unwrap()
+        );
+        std::fs::remove_file(dir.join("model.safetensors")).unwrap();
+        assert!(load_checkpoint(&dir, &Device::Cpu).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}

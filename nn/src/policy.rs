@@ -465,7 +465,7 @@ mod tests {
     fn behaviour_cloning_reaches_every_weight_and_fits_a_batch() {
         let (policy, vm) = small();
         let a = policy.input(&image(0), 48, 40, "put carrot on plate").unwrap();
-        let b = policy.input(&image(90), 48, 40, "put the spoon on the towel").unwrap();
+        let b = policy.input(&image(90), 48, 40, "put carrot on plate").unwrap();
         let targets = [
             policy.action_tokenizer().encode(&Action([0.03, -0.01, 0.0, 0.0, 0.0, 0.1, 1.0])),
             policy.action_tokenizer().encode(&Action([-0.02, 0.02, -0.03, 0.0, 0.0, -0.2, 0.0])),

@@ -101,3 +101,40 @@ async fn the_sampler_serves_the_native_base_policy_to_the_simulator() {
     assert!(seen.len() > 1, "sampled actions at temperature 1 vary from step to step");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_whole_episode_runs_through_the_robot_entry_point() {
+    let mut fabric = Fabric::new().await;
+    fabric.start_test_sampler("sampler-a", 1.0).await;
+    fabric.start_test_replica("replica-0", 1.0, 0.2).await;
+    fabric.start_coordinator(&["k=2"]).await;
+    fabric.wait_coordinator().await;
+
+    let report = std::env::temp_dir().join(format!("verispace-sim-report-{}.json", std::process::id()));
+    let config = verispace_sim::Config {
+        robot: "sim-9".into(),
+        zenoh: verispace_common::net::ZenohSettings {
+            mode: Some("peer".into()),
+            connect: vec![fabric.router.endpoint.clone()],
+            listen: vec!["tcp/127.0.0.1:0".into()],
+            multicast_scouting: Some(false),
+            ..Default::default()
+        },
+        tasks: vec![Task::Stack],
+        episodes: 1,
+        report: Some(report.clone()),
+        ..Default::default()
+    };
+    let summary = verispace_sim::run(config, tokio_util::sync::CancellationToken::new())
+        .await
+        .unwrap();
+    assert_eq!(summary.per_task["stack"].1, 1);
+    let episode = &summary.episodes[0];
+    assert_eq!(episode.steps, Task::Stack.episode_limit());
+    assert_eq!(episode.verified_steps, episode.steps, "every step was verified");
+    assert_eq!(episode.step_ms.len(), episode.steps);
+    let written: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();
+    assert_eq!(written["episodes"][0]["steps"], episode.steps);
+    std::fs::remove_file(&report).ok();
+}

@@ -6,7 +6,9 @@
 //! - [`render`]: the pinhole camera and the ray-casting RGB-D renderer.
 //! - [`expert`]: the scripted expert on privileged state.
 //! - [`env`]: one episode, and the observation messages a robot publishes.
+//! - [`annotate`]: reasoning annotations (SGAR's three steps) from the privileged state.
 
+pub mod annotate;
 pub mod env;
 pub mod expert;
 pub mod objects;

@@ -92,7 +92,10 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
             seed += 1;
             // The expert succeeds nearly always; a run of failures means something is broken.
             if summary.failed_episodes > options.episodes.max(10) {
-                anyhow::bail!("the expert failed {} episodes of {task}", summary.failed_episodes);
+                anyhow::bail!(
+                    "the expert failed {} episodes of {task}",
+                    summary.failed_episodes
+                );
             }
         }
         summary.demos += written;
@@ -172,7 +175,10 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
 }
 
 fn push<T: Clone>(field: &mut Option<Vec<T>>, values: &[T]) {
-    field.as_mut().expect("collected field").extend_from_slice(values);
+    field
+        .as_mut()
+        .expect("collected field")
+        .extend_from_slice(values);
 }
 
 fn push_one<T>(field: &mut Option<Vec<T>>, value: T) {

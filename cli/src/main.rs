@@ -42,7 +42,11 @@ enum Command {
     /// robomimic/LIBERO layout.
     Collect {
         /// Tasks, comma-separated (carrot, eggplant, stack, spoon).
-        #[arg(long, value_delimiter = ',', default_value = "carrot,eggplant,stack,spoon")]
+        #[arg(
+            long,
+            value_delimiter = ',',
+            default_value = "carrot,eggplant,stack,spoon"
+        )]
         tasks: Vec<verispace_sim::Task>,
         /// Successful demonstrations per task.
         #[arg(long, default_value_t = 100)]
@@ -273,10 +277,17 @@ async fn main() -> anyhow::Result<()> {
                     report.control_steps_per_s
                 );
                 for (task, rate) in &report.expert_success {
-                    println!("expert {task}: {:.0} % of {}", rate * 100.0, report.expert_episodes);
+                    println!(
+                        "expert {task}: {:.0} % of {}",
+                        rate * 100.0,
+                        report.expert_episodes
+                    );
                 }
                 for (task, rate) in report.base_greedy_success.iter().flatten() {
-                    println!("base policy (greedy) {task}: {:.0} % of {policy_episodes}", rate * 100.0);
+                    println!(
+                        "base policy (greedy) {task}: {:.0} % of {policy_episodes}",
+                        rate * 100.0
+                    );
                 }
             }
             Ok(())
@@ -297,7 +308,8 @@ async fn main() -> anyhow::Result<()> {
                 env: verispace_sim::EnvConfig::default(),
                 progress: true,
             };
-            let summary = tokio::task::block_in_place(|| verispace_cli::collect::collect(&options))?;
+            let summary =
+                tokio::task::block_in_place(|| verispace_cli::collect::collect(&options))?;
             println!("{}", serde_json::to_string(&summary)?);
             Ok(())
         }

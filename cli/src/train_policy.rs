@@ -108,7 +108,11 @@ fn load(options: &TrainPolicyOptions) -> anyhow::Result<(Vec<Demo>, Vec<bool>)> 
     let mut demos = Vec::new();
     let mut held_out = Vec::new();
     let files = dataset_files(&options.data)?;
-    anyhow::ensure!(!files.is_empty(), "no *.hdf5 files in {}", options.data.display());
+    anyhow::ensure!(
+        !files.is_empty(),
+        "no *.hdf5 files in {}",
+        options.data.display()
+    );
     for file in files {
         let reader = Reader::open(&file)?;
         let names = reader.demo_names();
@@ -158,7 +162,12 @@ fn inputs(policy: &BasePolicy, data: &Data, batch: &[&Sample]) -> anyhow::Result
         .iter()
         .map(|s| {
             let demo = &data.demos[s.demo];
-            Ok(policy.input(demo.frame_rgb(s.t), demo.width, demo.height, &demo.instruction)?)
+            Ok(policy.input(
+                demo.frame_rgb(s.t),
+                demo.width,
+                demo.height,
+                &demo.instruction,
+            )?)
         })
         .collect()
 }
@@ -220,7 +229,11 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
                 t,
                 tokens: model.action_tokenizer().encode(&Action(*a)),
             };
-            if held_out[i] { val.push(sample) } else { train.push(sample) }
+            if held_out[i] {
+                val.push(sample)
+            } else {
+                train.push(sample)
+            }
         }
     }
     let data = Data { demos, train, val };
@@ -271,7 +284,10 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             recent.remove(0);
         }
         let (l, a) = mean(&recent);
-        bar.set_message(format!("loss {l:.3}  token acc {a:.3}  val acc {:.3}", val_metrics.1));
+        bar.set_message(format!(
+            "loss {l:.3}  token acc {a:.3}  val acc {:.3}",
+            val_metrics.1
+        ));
         bar.inc(1);
         let done = step + 1 == options.steps;
         if (step + 1) % options.checkpoint_every.max(1) == 0 || done {

@@ -22,7 +22,8 @@ fn training_writes_checkpoints_and_resumes() {
     let mut options = TrainPolicyOptions {
         data,
         out: root.join("policy"),
-        tokenizer: std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json"),
+        tokenizer: std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../models/tiny/tokenizer.json"),
         steps: 4,
         batch: 2,
         lr: 1e-3,
@@ -38,8 +39,10 @@ fn training_writes_checkpoints_and_resumes() {
     assert_eq!(report.steps, 4);
     assert!(report.val_samples > 0 && report.train_samples > report.val_samples);
     assert!(report.val_loss.is_finite() && report.train_loss.is_finite());
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(options.out.join("train_state.json")).unwrap()).unwrap();
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(options.out.join("train_state.json")).unwrap(),
+    )
+    .unwrap();
     assert_eq!(state["step"], 4);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
 
@@ -47,12 +50,18 @@ fn training_writes_checkpoints_and_resumes() {
     options.steps = 6;
     options.resume = true;
     train_policy(&options).unwrap();
-    let state: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(options.out.join("train_state.json")).unwrap()).unwrap();
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(options.out.join("train_state.json")).unwrap(),
+    )
+    .unwrap();
     assert_eq!(state["step"], 6);
-    assert_ne!(before, std::fs::read(options.out.join("model.safetensors")).unwrap());
+    assert_ne!(
+        before,
+        std::fs::read(options.out.join("model.safetensors")).unwrap()
+    );
 
-    let policy = verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
+    let policy =
+        verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
     let stats = &policy.config().action_stats;
     assert!(stats.q01[0] < 0.0 && stats.q99[0] > 0.0, "{stats:?}");
     assert!(!stats.mask[6], "the gripper is not normalised");

@@ -87,7 +87,11 @@ pub fn init(
     device: &Device,
 ) -> std::result::Result<(BasePolicy, candle_nn::VarMap), PolicyModelError> {
     let mut weights = candle_nn::VarMap::new();
-    let policy = BasePolicy::new(cfg.clone(), text, VarBuilder::from_varmap(&weights, DType::F32, device))?;
+    let policy = BasePolicy::new(
+        cfg.clone(),
+        text,
+        VarBuilder::from_varmap(&weights, DType::F32, device),
+    )?;
     let positions = crate::vision::sincos_position_embeddings(
         cfg.vision.grid(),
         cfg.vision.hidden_size,
@@ -128,7 +132,9 @@ impl BasePolicy {
         }
         let actions = ActionTokenizer::new(cfg.action_stats.clone(), cfg.decoder.vocab_size)
             .map_err(|e| PolicyModelError::Actions(e.to_string()))?;
-        let pad_id = text.encode(" ").map_err(|e| PolicyModelError::Text(e.to_string()))?[0];
+        let pad_id = text
+            .encode(" ")
+            .map_err(|e| PolicyModelError::Text(e.to_string()))?[0];
         let device = vb.device().clone();
         Ok(BasePolicy {
             vision: VisionEncoder::new(cfg.vision.clone(), vb.pp("vision_tower.vision_model"))?,
@@ -192,22 +198,37 @@ impl BasePolicy {
         let image = self
             .projector
             .forward(&self.vision.forward_mode(&pixels, mode)?)?;
-        let ids: Vec<u32> = inputs.iter().flat_map(|i| i.prompt.iter().copied()).collect();
+        let ids: Vec<u32> = inputs
+            .iter()
+            .flat_map(|i| i.prompt.iter().copied())
+            .collect();
         let ids = Tensor::from_vec(ids, (inputs.len(), self.cfg.prompt_tokens), &self.device)?;
         Tensor::cat(&[&image, &self.decoder.embed(&ids)?], 1)
     }
 
     /// Teacher-forced cross-entropy of the seven action tokens of `targets` (token ids,
     /// `[batch, 7]`), and the fraction of them predicted exactly, in training mode.
-    pub fn loss(&self, inputs: &[&PolicyInput], targets: &[[u32; ACTION_DIM]]) -> Result<(Tensor, f32)> {
+    pub fn loss(
+        &self,
+        inputs: &[&PolicyInput],
+        targets: &[[u32; ACTION_DIM]],
+    ) -> Result<(Tensor, f32)> {
         let b = inputs.len();
         let prefix = self.prefix(inputs, Mode::Training)?;
         let flat: Vec<u32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
         let ids = Tensor::from_vec(flat, (b, ACTION_DIM), &self.device)?;
         // The first six action tokens are inputs; the prefix's last position predicts the first.
-        let embeds = Tensor::cat(&[&prefix, &self.decoder.embed(&ids.narrow(1, 0, ACTION_DIM - 1)?)?], 1)?;
+        let embeds = Tensor::cat(
+            &[
+                &prefix,
+                &self.decoder.embed(&ids.narrow(1, 0, ACTION_DIM - 1)?)?,
+            ],
+            1,
+        )?;
         let mut cache = self.decoder.new_cache();
-        let out = self.decoder.forward(&embeds, &mut cache, true, Mode::Training)?;
+        let out = self
+            .decoder
+            .forward(&embeds, &mut cache, true, Mode::Training)?;
         let logits = out.logits.expect("asked for logits");
         let start = prefix.dim(1)? - 1;
         let first = self.actions.first_id();
@@ -218,7 +239,11 @@ impl BasePolicy {
         let classes = (ids.to_dtype(DType::I64)? - first as f64)?.reshape(b * ACTION_DIM)?;
         let loss = candle_nn::loss::cross_entropy(&action_logits, &classes)?;
         let predicted = action_logits.argmax(D::Minus1)?.to_dtype(DType::I64)?;
-        let correct: f32 = predicted.eq(&classes)?.to_dtype(DType::F32)?.mean_all()?.to_scalar()?;
+        let correct: f32 = predicted
+            .eq(&classes)?
+            .to_dtype(DType::F32)?
+            .mean_all()?
+            .to_scalar()?;
         Ok((loss, correct))
     }
 
@@ -233,7 +258,9 @@ impl BasePolicy {
     ) -> std::result::Result<Vec<Action>, PolicyModelError> {
         let prefix = self.prefix(&[input], Mode::Inference)?;
         let mut cache = self.decoder.new_cache();
-        let out = self.decoder.forward(&prefix, &mut cache, true, Mode::Inference)?;
+        let out = self
+            .decoder
+            .forward(&prefix, &mut cache, true, Mode::Inference)?;
         let last = prefix.dim(1)? - 1;
         let mut logits = out
             .logits
@@ -255,7 +282,12 @@ impl BasePolicy {
             }
             if dim + 1 < ACTION_DIM {
                 let ids = Tensor::from_vec(chosen, (k, 1), &self.device)?;
-                let out = self.decoder.forward(&self.decoder.embed(&ids)?, &mut cache, true, Mode::Inference)?;
+                let out = self.decoder.forward(
+                    &self.decoder.embed(&ids)?,
+                    &mut cache,
+                    true,
+                    Mode::Inference,
+                )?;
                 logits = out.logits.expect("asked for logits").squeeze(1)?;
             }
         }
@@ -282,7 +314,10 @@ fn pick(logits: &[f32], temperature: f32, rng: &mut impl Rng) -> usize {
         return argmax;
     }
     let top = logits[argmax];
-    let weights: Vec<f32> = logits.iter().map(|l| ((l - top) / temperature).exp()).collect();
+    let weights: Vec<f32> = logits
+        .iter()
+        .map(|l| ((l - top) / temperature).exp())
+        .collect();
     let total: f32 = weights.iter().sum();
     let mut u = rng.random::<f32>() * total;
     for (i, w) in weights.iter().enumerate() {
@@ -308,7 +343,10 @@ pub struct PolicyCheckpointConfig {
 #[derive(Debug, thiserror::Error)]
 pub enum PolicyCheckpointError {
     #[error("policy checkpoint {path}: {message}")]
-    Io { path: std::path::PathBuf, message: String },
+    Io {
+        path: std::path::PathBuf,
+        message: String,
+    },
     #[error("policy checkpoint {path}: format {got}, this build reads format {POLICY_CHECKPOINT_FORMAT}")]
     Format { path: std::path::PathBuf, got: u32 },
     #[error("policy checkpoint {path}: {source}")]
@@ -395,7 +433,8 @@ mod tests {
     use rand::SeedableRng;
 
     fn text() -> TextTokenizer {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json");
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json");
         TextTokenizer::from_file(&path, true).unwrap()
     }
 
@@ -416,25 +455,42 @@ mod tests {
         cfg.decoder.hidden_size = 32;
         cfg.decoder.intermediate_size = 64;
         let vm = VarMap::new();
-        let policy = BasePolicy::new(cfg, text, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+        let policy = BasePolicy::new(
+            cfg,
+            text,
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
         (policy, vm)
     }
 
     fn image(seed: u8) -> Vec<u8> {
-        (0..48 * 40 * 3).map(|i| ((i * 31) as u8).wrapping_add(seed)).collect()
+        (0..48 * 40 * 3)
+            .map(|i| ((i * 31) as u8).wrapping_add(seed))
+            .collect()
     }
 
     #[test]
     fn sampling_gives_k_actions_and_temperature_zero_is_greedy() {
         let (policy, _vm) = small();
-        let input = policy.input(&image(0), 48, 40, "put carrot on plate").unwrap();
+        let input = policy
+            .input(&image(0), 48, 40, "put carrot on plate")
+            .unwrap();
         assert_eq!(input.prompt.len(), policy.config().prompt_tokens);
         let mut rng = StdRng::seed_from_u64(1);
         let greedy = policy.sample(&input, 5, 0.0, &mut rng).unwrap();
         assert_eq!(greedy.len(), 5);
-        assert!(greedy.iter().all(|a| *a == greedy[0]), "greedy samples agree");
-        let again = policy.sample(&input, 1, 0.0, &mut StdRng::seed_from_u64(99)).unwrap();
-        assert_eq!(again[0], greedy[0], "greedy is repeatable whatever the seed");
+        assert!(
+            greedy.iter().all(|a| *a == greedy[0]),
+            "greedy samples agree"
+        );
+        let again = policy
+            .sample(&input, 1, 0.0, &mut StdRng::seed_from_u64(99))
+            .unwrap();
+        assert_eq!(
+            again[0], greedy[0],
+            "greedy is repeatable whatever the seed"
+        );
         for a in &greedy {
             // Normalised dimensions decode into [q01, q99]; the gripper, not normalised, into
             // the bins' own [-1, 1].
@@ -444,12 +500,17 @@ mod tests {
             assert!(a.0[ACTION_DIM - 1].abs() <= 1.0);
         }
         let spread = |t: f32| {
-            let s = policy.sample(&input, 32, t, &mut StdRng::seed_from_u64(2)).unwrap();
+            let s = policy
+                .sample(&input, 32, t, &mut StdRng::seed_from_u64(2))
+                .unwrap();
             let distinct: std::collections::HashSet<_> =
                 s.iter().map(|a| a.0.map(f32::to_bits)).collect();
             distinct.len()
         };
-        assert!(spread(0.1) < spread(2.0), "a higher temperature spreads the samples");
+        assert!(
+            spread(0.1) < spread(2.0),
+            "a higher temperature spreads the samples"
+        );
         assert!(spread(2.0) > 16);
     }
 
@@ -457,27 +518,50 @@ mod tests {
     fn a_prompt_that_does_not_fit_is_refused() {
         let (policy, _vm) = small();
         let long = "put the carrot ".repeat(20);
-        let err = policy.input(&image(0), 48, 40, &long).err().expect("refused");
-        assert!(matches!(err, PolicyModelError::PromptTooLong { limit: 24, .. }), "{err}");
+        let err = policy
+            .input(&image(0), 48, 40, &long)
+            .err()
+            .expect("refused");
+        assert!(
+            matches!(err, PolicyModelError::PromptTooLong { limit: 24, .. }),
+            "{err}"
+        );
     }
 
     #[test]
     fn behaviour_cloning_reaches_every_weight_and_fits_a_batch() {
         let (policy, vm) = small();
-        let a = policy.input(&image(0), 48, 40, "put carrot on plate").unwrap();
-        let b = policy.input(&image(90), 48, 40, "put carrot on plate").unwrap();
+        let a = policy
+            .input(&image(0), 48, 40, "put carrot on plate")
+            .unwrap();
+        let b = policy
+            .input(&image(90), 48, 40, "put carrot on plate")
+            .unwrap();
         let targets = [
-            policy.action_tokenizer().encode(&Action([0.03, -0.01, 0.0, 0.0, 0.0, 0.1, 1.0])),
-            policy.action_tokenizer().encode(&Action([-0.02, 0.02, -0.03, 0.0, 0.0, -0.2, 0.0])),
+            policy
+                .action_tokenizer()
+                .encode(&Action([0.03, -0.01, 0.0, 0.0, 0.0, 0.1, 1.0])),
+            policy
+                .action_tokenizer()
+                .encode(&Action([-0.02, 0.02, -0.03, 0.0, 0.0, -0.2, 0.0])),
         ];
         let (loss, _) = policy.loss(&[&a, &b], &targets).unwrap();
         let grads = loss.backward().unwrap();
         for (name, var) in vm.data().lock().unwrap().iter() {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
             let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
             assert!(norm > 0.0, "{name}: zero gradient");
         }
-        let mut opt = candle_nn::AdamW::new(vm.all_vars(), candle_nn::ParamsAdamW { lr: 3e-3, ..Default::default() }).unwrap();
+        let mut opt = candle_nn::AdamW::new(
+            vm.all_vars(),
+            candle_nn::ParamsAdamW {
+                lr: 3e-3,
+                ..Default::default()
+            },
+        )
+        .unwrap();
         let first: f32 = loss.to_scalar().unwrap();
         let mut accuracy = 0.0;
         for _ in 0..60 {
@@ -489,8 +573,13 @@ mod tests {
         let last: f32 = last.to_scalar().unwrap();
         assert!(last < first * 0.2, "loss {first} -> {last}");
         assert_eq!(accuracy, 1.0, "the batch is memorised");
-        let greedy = policy.sample(&a, 1, 0.0, &mut StdRng::seed_from_u64(0)).unwrap()[0];
-        assert_eq!(greedy, policy.action_tokenizer().decode(&targets[0]).unwrap());
+        let greedy = policy
+            .sample(&a, 1, 0.0, &mut StdRng::seed_from_u64(0))
+            .unwrap()[0];
+        assert_eq!(
+            greedy,
+            policy.action_tokenizer().decode(&targets[0]).unwrap()
+        );
     }
 
     #[test]
@@ -500,7 +589,9 @@ mod tests {
         save_checkpoint(&dir, policy.config(), policy.text(), &vm).unwrap();
         let back = load_checkpoint(&dir, &Device::Cpu).unwrap();
         assert_eq!(back.config(), policy.config());
-        let input = policy.input(&image(3), 48, 40, "put carrot on plate").unwrap();
+        let input = policy
+            .input(&image(3), 48, 40, "put carrot on plate")
+            .unwrap();
         let mut rng = StdRng::seed_from_u64(0);
         assert_eq!(
             back.sample(&input, 4, 1.0, &mut rng.clone()).unwrap(),

@@ -48,7 +48,10 @@ impl TextTokenizer {
 
     /// Wraps a built tokenizer, checking that its last ids are the action tokens when
     /// `require_action_tokens`.
-    pub fn from_tokenizer(inner: Tokenizer, require_action_tokens: bool) -> Result<Self, TextError> {
+    pub fn from_tokenizer(
+        inner: Tokenizer,
+        require_action_tokens: bool,
+    ) -> Result<Self, TextError> {
         let vocab_size = inner.get_vocab_size(true);
         if require_action_tokens {
             for i in 0..BINS {
@@ -90,4 +93,3 @@ impl TextTokenizer {
             .map_err(|e| TextError::Build(e.to_string()))
     }
 }
-

@@ -172,13 +172,27 @@ impl VisionEncoder {
         let emb = vb.pp("embeddings");
         let patch = emb
             .pp("patch_embedding")
-            .get_with_hints((h, 3, p, p), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?
+            .get_with_hints(
+                (h, 3, p, p),
+                "weight",
+                candle_nn::init::DEFAULT_KAIMING_NORMAL,
+            )?
             .reshape((h, 3 * p * p))?;
-        let class = emb.get_with_hints(h, "class_embedding", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        let class = emb.get_with_hints(
+            h,
+            "class_embedding",
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
         let positions = emb.pp("position_embedding").get_with_hints(
             (cfg.grid() * cfg.grid() + 1, h),
             "weight",
-            candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 },
+            candle_nn::Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
         )?;
         let pre_norm = LayerNorm::new(h, vb.pp("pre_layrnorm"))?;
         // The last layer's output is never used (LLaVA reads the penultimate one).
@@ -252,7 +266,8 @@ impl VisionEncoder {
         debug_assert!(s >= g * p);
         let embedded = patches.matmul(&self.patch.t()?)?.reshape((b, g * g, h))?;
         let class = self.class.reshape((1, 1, h))?.repeat((b, 1, 1))?;
-        let x = Tensor::cat(&[&class, &embedded], 1)?.broadcast_add(&self.positions.unsqueeze(0)?)?;
+        let x =
+            Tensor::cat(&[&class, &embedded], 1)?.broadcast_add(&self.positions.unsqueeze(0)?)?;
         let mut x = self.pre_norm.forward(&x, mode)?;
         for layer in &self.layers {
             x = layer.forward(&x, self.cfg.num_attention_heads, mode)?;
@@ -289,7 +304,9 @@ mod tests {
     use candle_core::{DType, IndexOp};
     use candle_nn::VarMap;
     use candle_transformers::models::clip::text_model::Activation;
-    use candle_transformers::models::clip::vision_model::{ClipVisionConfig, ClipVisionTransformer};
+    use candle_transformers::models::clip::vision_model::{
+        ClipVisionConfig, ClipVisionTransformer,
+    };
 
     const DTYPE: DType = DType::F32;
 
@@ -361,7 +378,9 @@ mod tests {
         let data = vm.data().lock().unwrap();
         assert!(!data.is_empty());
         for (name, var) in data.iter() {
-            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{name}: no gradient"));
             let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
             assert!(norm > 0.0, "{name}: zero gradient");
         }

@@ -66,7 +66,11 @@ impl Policy for NativePolicy {
         let model = self.model.clone();
         let rng = self.rng.clone();
         let camera = &obs.camera;
-        let (rgb, width, height) = (camera.rgb.clone(), camera.width as usize, camera.height as usize);
+        let (rgb, width, height) = (
+            camera.rgb.clone(),
+            camera.width as usize,
+            camera.height as usize,
+        );
         let instruction = obs.instruction.clone();
         async move {
             // The model runs on the CPU for tens of milliseconds: keep it off the async workers.

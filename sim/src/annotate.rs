@@ -57,10 +57,18 @@ fn offset_words(d: Vector3<f32>) -> String {
     let mut parts = Vec::new();
     let (x, y) = (cm(d.x), cm(d.y));
     if x != 0 {
-        parts.push(format!("{} cm {}", x.abs(), if x > 0 { "in front of" } else { "behind" }));
+        parts.push(format!(
+            "{} cm {}",
+            x.abs(),
+            if x > 0 { "in front of" } else { "behind" }
+        ));
     }
     if y != 0 {
-        parts.push(format!("{} cm {}", y.abs(), if y > 0 { "left of" } else { "right of" }));
+        parts.push(format!(
+            "{} cm {}",
+            y.abs(),
+            if y > 0 { "left of" } else { "right of" }
+        ));
     }
     if parts.is_empty() {
         "right over".to_string()
@@ -107,7 +115,8 @@ pub fn annotate(
     let describe = |name: &str, pose: &Isometry3<f32>, rest: f32, with_height: bool| {
         let p = Point3::from(pose.translation.vector);
         let seen = camera.project(&p).filter(|(u, v, z)| {
-            let inside = *u >= 0.0 && *v >= 0.0 && *u < camera.width as f32 && *v < camera.height as f32;
+            let inside =
+                *u >= 0.0 && *v >= 0.0 && *u < camera.width as f32 && *v < camera.height as f32;
             inside
                 && depth.is_none_or(|d| {
                     let i = v.floor() as usize * camera.width + u.floor() as usize;
@@ -163,10 +172,18 @@ pub fn annotate(
     // (the source while not holding it, the target once held).
     let a = candidate.0;
     let mut motion = Vec::new();
-    for (v, plus, minus) in [(a[0], "forward", "back"), (a[1], "left", "right"), (a[2], "up", "down")] {
+    for (v, plus, minus) in [
+        (a[0], "forward", "back"),
+        (a[1], "left", "right"),
+        (a[2], "up", "down"),
+    ] {
         let c = cm(v);
         if c != 0 {
-            motion.push(format!("{} cm {}", c.abs(), if c > 0 { plus } else { minus }));
+            motion.push(format!(
+                "{} cm {}",
+                c.abs(),
+                if c > 0 { plus } else { minus }
+            ));
         }
     }
     let moves = if motion.is_empty() {
@@ -208,7 +225,8 @@ pub fn annotate(
         }
         let o = world.object_pose(i).translation.vector;
         let top = o.z + world.objects()[i].spec.rest_height;
-        (after - o).xy().norm() < world.objects()[i].spec.footprint_radius + 0.02 && after.z < top + 0.01
+        (after - o).xy().norm() < world.objects()[i].spec.footprint_radius + 0.02
+            && after.z < top + 0.01
     });
     let effect = format!(
         "The action {moves}{turn}, {grip}, and brings it from {before_d} cm to {after_d} cm from the {goal_name}. Collision risk is {}.",

@@ -82,7 +82,10 @@ impl Episode {
     pub fn render(&self) -> Frame {
         let mut frame = render::render(&self.camera, &self.world.visible_parts());
         if self.variant == Variant::SensorNoise {
-            render::add_depth_noise(&mut frame, self.seed.wrapping_mul(1_000_003) + self.step as u64);
+            render::add_depth_noise(
+                &mut frame,
+                self.seed.wrapping_mul(1_000_003) + self.step as u64,
+            );
         }
         frame
     }

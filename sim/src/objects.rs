@@ -76,7 +76,11 @@ const WOOD: Colour = [0.62, 0.50, 0.38];
 
 /// The table's top is the plane z = 0 of the robot base frame.
 pub fn table() -> Part {
-    part(SharedShape::cuboid(0.5, 0.6, 0.02), at(0.4, 0.0, -0.02), WOOD)
+    part(
+        SharedShape::cuboid(0.5, 0.6, 0.02),
+        at(0.4, 0.0, -0.02),
+        WOOD,
+    )
 }
 
 /// The floor below the table, for the pixels that see past it.

@@ -149,7 +149,11 @@ struct Prepared<'a> {
 pub fn render(camera: &PinholeCamera, parts: &[(Part, Isometry3<f32>)]) -> Frame {
     let (w, h) = (camera.width, camera.height);
     let k = camera.intrinsics;
-    let cam_rot = camera.cam_to_base.rotation.to_rotation_matrix().into_inner();
+    let cam_rot = camera
+        .cam_to_base
+        .rotation
+        .to_rotation_matrix()
+        .into_inner();
     let cam_origin = Point3::from(camera.cam_to_base.translation.vector);
     let prepared: Vec<Prepared> = parts
         .iter()
@@ -249,14 +253,16 @@ pub fn add_depth_noise(frame: &mut Frame, seed: u64) {
             if z <= 0.0 {
                 continue;
             }
-            let edge = [(1i32, 0i32), (0, 1), (-1, 0), (0, -1)].iter().any(|(du, dv)| {
-                let (nu, nv) = (u as i32 + du, v as i32 + dv);
-                nu >= 0
-                    && nv >= 0
-                    && (nu as usize) < w
-                    && (nv as usize) < h
-                    && (clean[nv as usize * w + nu as usize] - z).abs() > 0.03
-            });
+            let edge = [(1i32, 0i32), (0, 1), (-1, 0), (0, -1)]
+                .iter()
+                .any(|(du, dv)| {
+                    let (nu, nv) = (u as i32 + du, v as i32 + dv);
+                    nu >= 0
+                        && nv >= 0
+                        && (nu as usize) < w
+                        && (nv as usize) < h
+                        && (clean[nv as usize * w + nu as usize] - z).abs() > 0.03
+                });
             if (edge && rng.random_bool(0.5)) || rng.random_bool(0.01) {
                 frame.depth[i] = 0.0;
                 continue;

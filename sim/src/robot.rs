@@ -71,7 +71,11 @@ impl FabricRobot {
 
     /// Publishes the episode's current observation and waits for the action that answers it.
     /// Messages for earlier steps (late answers to a previous episode, say) are skipped.
-    pub async fn step(&self, episode: &Episode, timeout: Duration) -> Result<StepReply, RobotError> {
+    pub async fn step(
+        &self,
+        episode: &Episode,
+        timeout: Duration,
+    ) -> Result<StepReply, RobotError> {
         let frame = episode.render();
         let stamp_ns = SystemTime::now()
             .duration_since(UNIX_EPOCH)
@@ -141,7 +145,8 @@ pub async fn run_episode(
     mut episode: Episode,
     timeout: Duration,
 ) -> Result<EpisodeOutcome, RobotError> {
-    let span = info_span!("episode", robot = %robot.id(), task = %episode.task, seed = episode.seed);
+    let span =
+        info_span!("episode", robot = %robot.id(), task = %episode.task, seed = episode.seed);
     async move {
         let mut outcome = EpisodeOutcome {
             task: episode.task,

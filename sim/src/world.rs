@@ -155,7 +155,8 @@ impl Layout {
             let mut objects = Vec::new();
             let mut pedestals = Vec::new();
             for ((spec, role), (x, y, _)) in specs.into_iter().zip(placed) {
-                let yaw = rng.random_range(-std::f32::consts::FRAC_PI_2..std::f32::consts::FRAC_PI_2);
+                let yaw =
+                    rng.random_range(-std::f32::consts::FRAC_PI_2..std::f32::consts::FRAC_PI_2);
                 let mut z = spec.rest_height;
                 if role == Role::Target {
                     for c in 0..variant.pedestal_cubes() {
@@ -297,7 +298,8 @@ impl World {
 
         let ee = Isometry3::translation(HOME[0], HOME[1], HOME[2]);
         let gripper_body = bodies.insert(RigidBodyBuilder::kinematic_position_based().position(ee));
-        let kinematic_fixed = ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED;
+        let kinematic_fixed =
+            ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED;
         let mut gripper_collider = |shape: SharedShape, pose: Isometry3<f32>| {
             let h = colliders.insert_with_parent(
                 ColliderBuilder::new(shape)
@@ -381,12 +383,17 @@ impl World {
             return;
         }
         let a = action.0;
-        let gripper = if a[6].is_finite() { a[6].clamp(0.0, 1.0) } else { self.opening };
+        let gripper = if a[6].is_finite() {
+            a[6].clamp(0.0, 1.0)
+        } else {
+            self.opening
+        };
         self.set_gripper(gripper);
         let clip = |v: f32, m: f32| if v.is_finite() { v.clamp(-m, m) } else { 0.0 };
         let mut p = self.ee.translation.vector;
         for i in 0..3 {
-            p[i] = (p[i] + clip(a[i], MAX_STEP_TRANSLATION)).clamp(WORKSPACE_MIN[i], WORKSPACE_MAX[i]);
+            p[i] =
+                (p[i] + clip(a[i], MAX_STEP_TRANSLATION)).clamp(WORKSPACE_MIN[i], WORKSPACE_MAX[i]);
         }
         let delta = UnitQuaternion::from_euler_angles(
             clip(a[3], MAX_STEP_ROTATION),
@@ -550,7 +557,10 @@ impl World {
             self.release();
         }
         let gap = match &self.held {
-            Some(h) => self.objects[h.object].spec.grip_half_width.max(MIN_HALF_GAP),
+            Some(h) => self.objects[h.object]
+                .spec
+                .grip_half_width
+                .max(MIN_HALF_GAP),
             None => half_gap(self.opening),
         };
         for (side, c) in [(1.0, self.fingers[0]), (-1.0, self.fingers[1])] {
@@ -596,7 +606,8 @@ impl World {
                 let aligned = match o.spec.symmetry {
                     GraspSymmetry::Round => true,
                     GraspSymmetry::Elongated => {
-                        wrap(yaw - ee_yaw, std::f32::consts::PI).abs() <= self.config.grasp_yaw_tolerance
+                        wrap(yaw - ee_yaw, std::f32::consts::PI).abs()
+                            <= self.config.grasp_yaw_tolerance
                     }
                     GraspSymmetry::Square => {
                         wrap(yaw - ee_yaw, std::f32::consts::FRAC_PI_2).abs()
@@ -622,7 +633,10 @@ impl World {
     /// The half gap between the fingers, metres.
     pub fn finger_half_gap(&self) -> f32 {
         match &self.held {
-            Some(h) => self.objects[h.object].spec.grip_half_width.max(MIN_HALF_GAP),
+            Some(h) => self.objects[h.object]
+                .spec
+                .grip_half_width
+                .max(MIN_HALF_GAP),
             None => half_gap(self.opening),
         }
     }
@@ -677,9 +691,8 @@ impl World {
             return false;
         }
         let target_pose = self.object_pose(t);
-        let local = target_pose.inverse_transform_point(&Point3::from(
-            self.object_pose(s).translation.vector,
-        ));
+        let local = target_pose
+            .inverse_transform_point(&Point3::from(self.object_pose(s).translation.vector));
         let [hx, hy] = self.objects[t].spec.support_half_extents;
         let within = local.x.abs() <= hx && local.y.abs() <= hy;
         let above = local.z > self.objects[t].spec.support_height;
@@ -688,7 +701,11 @@ impl World {
                 .contact_pairs_with(*c)
                 .filter(|p| p.has_any_active_contact)
                 .any(|p| {
-                    let other = if p.collider1 == *c { p.collider2 } else { p.collider1 };
+                    let other = if p.collider1 == *c {
+                        p.collider2
+                    } else {
+                        p.collider1
+                    };
                     self.owners.get(&other) == Some(&Owner::Object(t))
                 })
         });

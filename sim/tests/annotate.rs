@@ -7,7 +7,12 @@ use verispace_sim::world::Role;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 fn episode() -> Episode {
-    Episode::new(Task::Carrot, Variant::Nominal, 1_000_000, &EnvConfig::default())
+    Episode::new(
+        Task::Carrot,
+        Variant::Nominal,
+        1_000_000,
+        &EnvConfig::default(),
+    )
 }
 
 #[test]
@@ -15,7 +20,13 @@ fn the_documented_example_is_what_the_annotator_writes() {
     let ep = episode();
     let frame = ep.render();
     let a = expert::act(ep.world());
-    let n = annotate(Task::Carrot, ep.world(), ep.camera(), Some(&frame.depth), &a);
+    let n = annotate(
+        Task::Carrot,
+        ep.world(),
+        ep.camera(),
+        Some(&frame.depth),
+        &a,
+    );
     assert_eq!(
         n.grounding,
         "The carrot is visible in the centre of the image, at x 43 cm, y 9 cm, 0 cm above the \
@@ -45,7 +56,11 @@ fn once_the_source_is_held_the_next_subgoal_is_the_target() {
     assert!(ep.world().held().is_some(), "the expert grasps the carrot");
     let a = expert::act(ep.world());
     let n = annotate(Task::Carrot, ep.world(), ep.camera(), None, &a);
-    assert!(n.relations.contains("The gripper holds the carrot"), "{}", n.relations);
+    assert!(
+        n.relations.contains("The gripper holds the carrot"),
+        "{}",
+        n.relations
+    );
     assert!(n.effect.contains("from the plate"), "{}", n.effect);
     assert!(n.effect.contains("keeps it closed"), "{}", n.effect);
 }
@@ -56,10 +71,28 @@ fn covered_objects_are_not_visible_and_a_dive_into_a_distractor_is_risky() {
     let frame = ep.render();
     // Something 1 cm in front of the lens covers every pixel.
     let covered = vec![0.01; frame.depth.len()];
-    let n = annotate(Task::Carrot, ep.world(), ep.camera(), Some(&covered), &Action::hold(1.0));
-    assert!(n.grounding.contains("The carrot is not visible"), "{}", n.grounding);
-    assert!(n.grounding.contains("The plate is not visible"), "{}", n.grounding);
-    assert!(n.effect.contains("keeps the gripper in place"), "{}", n.effect);
+    let n = annotate(
+        Task::Carrot,
+        ep.world(),
+        ep.camera(),
+        Some(&covered),
+        &Action::hold(1.0),
+    );
+    assert!(
+        n.grounding.contains("The carrot is not visible"),
+        "{}",
+        n.grounding
+    );
+    assert!(
+        n.grounding.contains("The plate is not visible"),
+        "{}",
+        n.grounding
+    );
+    assert!(
+        n.effect.contains("keeps the gripper in place"),
+        "{}",
+        n.effect
+    );
 
     let world = ep.world();
     let distractor = world
@@ -70,5 +103,9 @@ fn covered_objects_are_not_visible_and_a_dive_into_a_distractor_is_risky() {
     let d = world.object_pose(distractor).translation.vector - world.ee_pose().translation.vector;
     let dive = Action([d.x, d.y, d.z, 0.0, 0.0, 0.0, 1.0]);
     let n = annotate(Task::Carrot, world, ep.camera(), Some(&frame.depth), &dive);
-    assert!(n.effect.ends_with("Collision risk is high."), "{}", n.effect);
+    assert!(
+        n.effect.ends_with("Collision risk is high."),
+        "{}",
+        n.effect
+    );
 }

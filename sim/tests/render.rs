@@ -32,7 +32,10 @@ fn depth_back_projects_onto_the_table_and_a_box_top_within_2_mm() {
     let block_pose = Isometry3::translation(0.4, 0.05, top_z / 2.0);
     let parts = vec![
         (table.clone(), table.pose),
-        (box_part([0.04, 0.04, top_z / 2.0], [1.0, 0.0, 0.0]), block_pose),
+        (
+            box_part([0.04, 0.04, top_z / 2.0], [1.0, 0.0, 0.0]),
+            block_pose,
+        ),
     ];
     let frame = render::render(&camera, &parts);
     let (mut on_table, mut on_block) = (0, 0);
@@ -46,7 +49,11 @@ fn depth_back_projects_onto_the_table_and_a_box_top_within_2_mm() {
             let inside_block = (p.x - 0.4).abs() < 0.038 && (p.y - 0.05).abs() < 0.038;
             if inside_block && p.z > 0.01 {
                 // The camera looks down on the box, so interior pixels see its top face.
-                assert!((p.z - top_z).abs() < 0.002, "box top at ({u}, {v}): z = {}", p.z);
+                assert!(
+                    (p.z - top_z).abs() < 0.002,
+                    "box top at ({u}, {v}): z = {}",
+                    p.z
+                );
                 on_block += 1;
             } else if (p.x - 0.4).abs() > 0.1 || (p.y - 0.05).abs() > 0.1 {
                 // Well away from the box (and its shadowless sides), pixels see the table.
@@ -81,10 +88,16 @@ fn an_object_lands_at_the_pixel_its_projection_gives() {
     let (u, v, depth) = camera.project(&centre).expect("in front of the camera");
     let (u, v) = (u.floor() as usize, v.floor() as usize);
     let px = &frame.rgb[(v * frame.width + u) * 3..][..3];
-    assert!(px[2] > 100 && px[0] < 30 && px[1] < 30, "pixel ({u}, {v}) is {px:?}, not blue");
+    assert!(
+        px[2] > 100 && px[0] < 30 && px[1] < 30,
+        "pixel ({u}, {v}) is {px:?}, not blue"
+    );
     // The ray through the centre's pixel meets the front of the ball, up to a radius nearer.
     let d = frame.depth[v * frame.width + u];
-    assert!(d < depth && d > depth - 0.0205, "depth {d} vs centre depth {depth}");
+    assert!(
+        d < depth && d > depth - 0.0205,
+        "depth {d} vs centre depth {depth}"
+    );
     // Pixels 30 px away see the table, not the ball.
     let far = &frame.rgb[(v * frame.width + u + 30) * 3..][..3];
     assert!(far[2] < 150 || far[0] > 100, "{far:?}");

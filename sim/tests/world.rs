@@ -23,9 +23,21 @@ fn carrot_layout(yaw: f32) -> Layout {
         task: Task::Carrot,
         variant: Variant::Nominal,
         objects: vec![
-            (carrot.clone(), Role::Source, pose(0.4, 0.1, carrot.rest_height, yaw)),
-            (plate.clone(), Role::Target, pose(0.45, -0.15, plate.rest_height, 0.0)),
-            (ball.clone(), Role::Distractor, pose(0.3, 0.0, ball.rest_height, 0.0)),
+            (
+                carrot.clone(),
+                Role::Source,
+                pose(0.4, 0.1, carrot.rest_height, yaw),
+            ),
+            (
+                plate.clone(),
+                Role::Target,
+                pose(0.45, -0.15, plate.rest_height, 0.0),
+            ),
+            (
+                ball.clone(),
+                Role::Distractor,
+                pose(0.3, 0.0, ball.rest_height, 0.0),
+            ),
         ],
         pedestals: vec![],
     }
@@ -64,7 +76,9 @@ fn settle(world: &mut World, steps: usize) {
 #[test]
 fn resting_objects_stay_put_and_a_released_object_falls_onto_its_support() {
     let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
-    let before: Vec<_> = (0..3).map(|i| world.object_pose(i).translation.vector).collect();
+    let before: Vec<_> = (0..3)
+        .map(|i| world.object_pose(i).translation.vector)
+        .collect();
     settle(&mut world, 20);
     for (i, b) in before.iter().enumerate() {
         let moved = (world.object_pose(i).translation.vector - b).norm();
@@ -77,7 +91,10 @@ fn resting_objects_stay_put_and_a_released_object_falls_onto_its_support() {
     assert_eq!(world.held(), Some(0), "an aligned, centred grasp holds");
     move_to(&mut world, Vector3::new(0.45, -0.15, 0.12), 0.0, 0.0);
     let carried = world.object_pose(0).translation.vector;
-    assert!((carried.z - 0.12).abs() < 0.01, "the held carrot follows the gripper: {carried}");
+    assert!(
+        (carried.z - 0.12).abs() < 0.01,
+        "the held carrot follows the gripper: {carried}"
+    );
     world.step(&Action::hold(1.0));
     assert_eq!(world.held(), None);
     settle(&mut world, 5);
@@ -99,17 +116,38 @@ fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
     assert_eq!(world.held(), None, "an off-centre grasp must not hold");
 
     // Centred but turned 60 degrees from the carrot's long axis: no grasp either.
-    let mut world = World::new(&carrot_layout(std::f32::consts::FRAC_PI_3), WorldConfig::default());
+    let mut world = World::new(
+        &carrot_layout(std::f32::consts::FRAC_PI_3),
+        WorldConfig::default(),
+    );
     move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
     world.step(&Action::hold(0.0));
-    assert_eq!(world.held(), None, "a misaligned grasp on an elongated object must not hold");
+    assert_eq!(
+        world.held(),
+        None,
+        "a misaligned grasp on an elongated object must not hold"
+    );
 
     // The same yaw error on the round ball does not matter.
     let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
-    move_to(&mut world, Vector3::new(0.3, 0.0, 0.1), std::f32::consts::FRAC_PI_3, 1.0);
-    move_to(&mut world, Vector3::new(0.3, 0.0, 0.02), std::f32::consts::FRAC_PI_3, 1.0);
+    move_to(
+        &mut world,
+        Vector3::new(0.3, 0.0, 0.1),
+        std::f32::consts::FRAC_PI_3,
+        1.0,
+    );
+    move_to(
+        &mut world,
+        Vector3::new(0.3, 0.0, 0.02),
+        std::f32::consts::FRAC_PI_3,
+        1.0,
+    );
     world.step(&Action::hold(0.0));
-    assert_eq!(world.held(), Some(2), "a centred grasp on the ball holds at any yaw");
+    assert_eq!(
+        world.held(),
+        Some(2),
+        "a centred grasp on the ball holds at any yaw"
+    );
 }
 
 #[test]
@@ -149,7 +187,11 @@ fn the_arm_stops_at_the_table_and_a_held_object_pressed_into_it_slips() {
     for _ in 0..6 {
         world.step(&Action([0.0, 0.0, -0.05, 0.0, 0.25, 0.0, 0.0]));
     }
-    assert_eq!(world.held(), None, "the pressed carrot slipped out of the fingers");
+    assert_eq!(
+        world.held(),
+        None,
+        "the pressed carrot slipped out of the fingers"
+    );
     let z = world.object_pose(0).translation.z;
     assert!(z > 0.0, "the carrot stays above the table: {z}");
 }
@@ -166,7 +208,10 @@ fn the_same_seed_gives_the_same_episode() {
     };
     let (rgb_a, state_a) = run(7);
     let (rgb_b, state_b) = run(7);
-    assert_eq!(state_a, state_b, "object poses differ between identical runs");
+    assert_eq!(
+        state_a, state_b,
+        "object poses differ between identical runs"
+    );
     assert!(rgb_a == rgb_b, "frames differ between identical runs");
     let (_, state_c) = run(8);
     assert_ne!(state_a, state_c, "another seed gives another layout");
@@ -176,12 +221,21 @@ fn the_same_seed_gives_the_same_episode() {
 fn layouts_have_one_to_three_distractors_and_no_overlaps() {
     for seed in 0..50 {
         let layout = Layout::sample(Task::Spoon, Variant::Nominal, seed);
-        let distractors = layout.objects.iter().filter(|o| o.1 == Role::Distractor).count();
+        let distractors = layout
+            .objects
+            .iter()
+            .filter(|o| o.1 == Role::Distractor)
+            .count();
         assert!((1..=3).contains(&distractors), "seed {seed}: {distractors}");
         for (i, a) in layout.objects.iter().enumerate() {
             for b in &layout.objects[i + 1..] {
-                let d = (a.2.translation.vector - b.2.translation.vector).xy().norm();
-                assert!(d > a.0.footprint_radius + b.0.footprint_radius, "seed {seed} overlaps");
+                let d = (a.2.translation.vector - b.2.translation.vector)
+                    .xy()
+                    .norm();
+                assert!(
+                    d > a.0.footprint_radius + b.0.footprint_radius,
+                    "seed {seed} overlaps"
+                );
             }
         }
     }
@@ -199,7 +253,11 @@ fn out_of_distribution_variants_change_what_they_say() {
     for seed in 0..20 {
         let unseen = Layout::sample(Task::Carrot, Variant::UnseenObjects, seed);
         for o in unseen.objects.iter().filter(|o| o.1 == Role::Distractor) {
-            assert!(!seen.contains(&o.0.name), "{} is a training distractor", o.0.name);
+            assert!(
+                !seen.contains(&o.0.name),
+                "{} is a training distractor",
+                o.0.name
+            );
         }
     }
 
@@ -210,7 +268,10 @@ fn out_of_distribution_variants_change_what_they_say() {
     let holes = frame.depth.iter().filter(|d| **d == 0.0).count();
     assert!(holes > 0, "noisy depth has dropouts");
     let obs = noisy.observation("sim-0", &frame, 0);
-    assert_eq!(obs.camera.depth.encoding, verispace_common::DepthEncoding::U16);
+    assert_eq!(
+        obs.camera.depth.encoding,
+        verispace_common::DepthEncoding::U16
+    );
 }
 
 #[test]

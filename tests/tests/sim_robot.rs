@@ -67,7 +67,12 @@ fn random_policy_checkpoint(dir: &std::path::Path) {
     };
     let cfg = PolicyConfig::tiny(text.vocab_size(), stats);
     let vm = VarMap::new();
-    BasePolicy::new(cfg.clone(), text.clone(), VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    BasePolicy::new(
+        cfg.clone(),
+        text.clone(),
+        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+    )
+    .unwrap();
     policy::save_checkpoint(dir, &cfg, &text, &vm).unwrap();
 }
 
@@ -89,16 +94,25 @@ async fn the_sampler_serves_the_native_base_policy_to_the_simulator() {
     fabric.start_coordinator(&["k=4", "temperature=1.0"]).await;
     fabric.wait_coordinator().await;
 
-    let robot = FabricRobot::connect(&fabric.router.session, "sim-8").await.unwrap();
+    let robot = FabricRobot::connect(&fabric.router.session, "sim-8")
+        .await
+        .unwrap();
     let mut episode = Episode::new(Task::Spoon, Variant::Nominal, 3, &EnvConfig::default());
     let mut seen = std::collections::HashSet::new();
     for _ in 0..3 {
         let reply = robot.step(&episode, Duration::from_secs(20)).await.unwrap();
-        assert!(reply.msg.verified && !reply.msg.flags.fallback, "{:?}", reply.msg);
+        assert!(
+            reply.msg.verified && !reply.msg.flags.fallback,
+            "{:?}",
+            reply.msg
+        );
         seen.insert(reply.action.0.map(f32::to_bits));
         episode.step(&reply.action);
     }
-    assert!(seen.len() > 1, "sampled actions at temperature 1 vary from step to step");
+    assert!(
+        seen.len() > 1,
+        "sampled actions at temperature 1 vary from step to step"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -110,7 +124,8 @@ async fn a_whole_episode_runs_through_the_robot_entry_point() {
     fabric.start_coordinator(&["k=2"]).await;
     fabric.wait_coordinator().await;
 
-    let report = std::env::temp_dir().join(format!("verispace-sim-report-{}.json", std::process::id()));
+    let report =
+        std::env::temp_dir().join(format!("verispace-sim-report-{}.json", std::process::id()));
     let config = verispace_sim::Config {
         robot: "sim-9".into(),
         zenoh: verispace_common::net::ZenohSettings {
@@ -131,7 +146,10 @@ async fn a_whole_episode_runs_through_the_robot_entry_point() {
     assert_eq!(summary.per_task["stack"].1, 1);
     let episode = &summary.episodes[0];
     assert_eq!(episode.steps, Task::Stack.episode_limit());
-    assert_eq!(episode.verified_steps, episode.steps, "every step was verified");
+    assert_eq!(
+        episode.verified_steps, episode.steps,
+        "every step was verified"
+    );
     assert_eq!(episode.step_ms.len(), episode.steps);
     let written: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&report).unwrap()).unwrap();

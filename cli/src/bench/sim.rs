@@ -59,14 +59,18 @@ pub fn policy_success(
             let mut episode = Episode::new(task, Variant::Nominal, seed, config);
             while !episode.done() {
                 let frame = episode.render();
-                let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                let input =
+                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
                 let action = policy.sample(&input, 1, 0.0, &mut rng)?[0];
                 episode.step(&action);
             }
             successes += episode.success() as usize;
             on_episode(task, seed, episode.success());
         }
-        out.insert(task.slug().to_string(), successes as f64 / episodes.max(1) as f64);
+        out.insert(
+            task.slug().to_string(),
+            successes as f64 / episodes.max(1) as f64,
+        );
     }
     Ok(out)
 }
@@ -99,7 +103,10 @@ pub fn run(episodes: usize, config: &EnvConfig) -> SimReport {
             physics_steps += episode.world().physics_steps() - steps_before;
             successes += episode.success() as usize;
         }
-        expert_success.insert(task.slug().to_string(), successes as f64 / episodes.max(1) as f64);
+        expert_success.insert(
+            task.slug().to_string(),
+            successes as f64 / episodes.max(1) as f64,
+        );
     }
     SimReport {
         width: config.camera.width,

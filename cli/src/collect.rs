@@ -112,47 +112,27 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
     let mut rng = StdRng::seed_from_u64(seed ^ 0xDA27);
     let unit = Normal::new(0.0f32, 1.0).expect("unit normal");
     let camera = episode.camera().clone();
+    let k = camera.intrinsics;
     let names = episode.privileged().names;
-    let mut demo = Demo {
-        instruction: task.instruction().to_string(),
-        width: camera.width,
-        height: camera.height,
-        rgb: vec![],
-        depth: Some(vec![]),
-        actions: vec![],
-        ee_pos: Some(vec![]),
-        ee_quat: Some(vec![]),
-        gripper: Some(vec![]),
-        intrinsics: Some(vec![]),
-        extrinsics: Some(vec![]),
-        object_names: names,
-        object_poses: Some(vec![]),
-        held: Some(vec![]),
-        meta: serde_json::json!({
-            "task": task.slug(),
-            "seed": seed,
-            "variant": "nominal",
-            "noise": noise,
-            "success": true,
-        }),
-    };
-    let mut after_success = None;
+    let (mut rgb, mut depth, mut actions) = (vec![], vec![], vec![]);
+    let (mut ee_pos, mut ee_quat, mut gripper) = (vec![], vec![], vec![]);
+    let (mut poses, mut held) = (vec![], vec![]);
+    let mut first_success = None;
+    let mut stopped_after_success = false;
+    let mut t = 0;
     while !episode.done() {
         let frame = episode.render();
         let state = episode.robot_state();
         let privileged = episode.privileged();
         let action = expert::act(episode.world());
-        let k = camera.intrinsics;
-        demo.rgb.extend_from_slice(&frame.rgb);
-        push(&mut demo.depth, &frame.depth);
-        demo.actions.push(action.0);
-        push_one(&mut demo.ee_pos, state.ee_position);
-        push_one(&mut demo.ee_quat, state.ee_orientation);
-        push_one(&mut demo.gripper, state.gripper);
-        push_one(&mut demo.intrinsics, [k.fx, k.fy, k.cx, k.cy]);
-        push_one(&mut demo.extrinsics, camera.extrinsics());
-        push_one(&mut demo.object_poses, privileged.poses);
-        push_one(&mut demo.held, privileged.held);
+        rgb.extend_from_slice(&frame.rgb);
+        depth.extend_from_slice(&frame.depth);
+        actions.push(action.0);
+        ee_pos.push(state.ee_position);
+        ee_quat.push(state.ee_orientation);
+        gripper.push(state.gripper);
+        poses.push(privileged.poses);
+        held.push(privileged.held);
         let mut executed = action;
         if noise > 0.0 {
             for d in 0..3 {
@@ -161,26 +141,42 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
             executed.0[5] += 4.0 * noise * unit.sample(&mut rng);
         }
         episode.step(&executed);
-        if after_success.is_none() && episode.success() {
-            after_success = Some(0);
+        if first_success.is_none() && episode.success() {
+            first_success = Some(t);
         }
-        if let Some(n) = after_success.as_mut() {
-            *n += 1;
-            if *n > STEPS_AFTER_SUCCESS {
-                return Some(demo);
-            }
+        if first_success.is_some_and(|s| t - s == STEPS_AFTER_SUCCESS) {
+            stopped_after_success = true;
+            break;
         }
+        t += 1;
     }
-    episode.success().then_some(demo)
-}
-
-fn push<T: Clone>(field: &mut Option<Vec<T>>, values: &[T]) {
-    field
-        .as_mut()
-        .expect("collected field")
-        .extend_from_slice(values);
-}
-
-fn push_one<T>(field: &mut Option<Vec<T>>, value: T) {
-    field.as_mut().expect("collected field").push(value);
+    // An episode that ran to its limit counts only if it ends in success.
+    if !stopped_after_success && !episode.success() {
+        return None;
+    }
+    let n = actions.len();
+    Some(Demo {
+        instruction: task.instruction().to_string(),
+        width: camera.width,
+        height: camera.height,
+        rgb,
+        depth: Some(depth),
+        actions,
+        ee_pos: Some(ee_pos),
+        ee_quat: Some(ee_quat),
+        gripper: Some(gripper),
+        // The camera does not move during an episode; the layout stores it per step all the same.
+        intrinsics: Some(vec![[k.fx, k.fy, k.cx, k.cy]; n]),
+        extrinsics: Some(vec![camera.extrinsics(); n]),
+        object_names: names,
+        object_poses: Some(poses),
+        held: Some(held),
+        meta: serde_json::json!({
+            "task": task.slug(),
+            "seed": seed,
+            "variant": "nominal",
+            "noise": noise,
+            "success": true,
+        }),
+    })
 }

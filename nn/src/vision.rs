@@ -253,7 +253,7 @@ impl VisionEncoder {
 
     /// [`Self::forward`] in the given mode; [`Mode::Training`] keeps gradients.
     pub fn forward_mode(&self, pixels: &Tensor, mode: Mode) -> Result<Tensor> {
-        let (b, c, s, _) = pixels.dims4()?;
+        let (b, c, _, _) = pixels.dims4()?;
         let (p, g, h) = (self.cfg.patch_size, self.cfg.grid(), self.cfg.hidden_size);
         // [b, c, g, p, g, p] -> [b, g, g, c, p, p]: each row one patch, in the conv weight's
         // (channel, y, x) order.
@@ -263,7 +263,6 @@ impl VisionEncoder {
             .reshape((b, c, g, p, g, p))?
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((b * g * g, c * p * p))?;
-        debug_assert!(s >= g * p);
         let embedded = patches.matmul(&self.patch.t()?)?.reshape((b, g * g, h))?;
         let class = self.class.reshape((1, 1, h))?.repeat((b, 1, 1))?;
         let x =

@@ -47,10 +47,16 @@ pub struct FabricRobot {
 /// The fabric's answer to one observation, as the robot saw it.
 #[derive(Clone, Debug)]
 pub struct StepReply {
-    pub action: Action,
     pub msg: ActionMsg,
     /// From publishing the observation to receiving the action.
     pub round_trip: Duration,
+}
+
+impl StepReply {
+    /// The action to execute.
+    pub fn action(&self) -> Action {
+        self.msg.action()
+    }
 }
 
 impl FabricRobot {
@@ -99,7 +105,7 @@ impl FabricRobot {
                     let msg: ActionMsg = protocol::decode(&sample.payload().to_bytes(), &limits)
                         .map_err(|e| RobotError::Decode(e.to_string()))?;
                     if msg.step == step {
-                        return Ok(StepReply { action: msg.action(), msg, round_trip: started.elapsed() });
+                        return Ok(StepReply { msg, round_trip: started.elapsed() });
                     }
                     debug!(robot = %self.id, got = msg.step, want = step, "skipping an action for another step");
                 }
@@ -160,7 +166,7 @@ pub async fn run_episode(
         };
         while !episode.done() {
             let reply = robot.step(&episode, timeout).await?;
-            episode.step(&reply.action);
+            episode.step(&reply.action());
             outcome.steps += 1;
             outcome.verified_steps += reply.msg.verified as usize;
             outcome.fallback_steps += reply.msg.flags.fallback as usize;

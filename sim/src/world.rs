@@ -298,14 +298,12 @@ impl World {
 
         let ee = Isometry3::translation(HOME[0], HOME[1], HOME[2]);
         let gripper_body = bodies.insert(RigidBodyBuilder::kinematic_position_based().position(ee));
-        let kinematic_fixed =
-            ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED;
         let mut gripper_collider = |shape: SharedShape, pose: Isometry3<f32>| {
             let h = colliders.insert_with_parent(
                 ColliderBuilder::new(shape)
                     .position(pose)
                     .friction(0.9)
-                    .active_collision_types(kinematic_fixed),
+                    .active_collision_types(kinematic_collision_types()),
                 gripper_body,
                 &mut bodies,
             );
@@ -547,22 +545,14 @@ impl World {
                 let body = self.objects[object].body;
                 self.bodies[body].set_body_type(RigidBodyType::KinematicPositionBased, true);
                 for c in self.objects[object].colliders.clone() {
-                    let kinematic_fixed =
-                        ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED;
-                    self.colliders[c].set_active_collision_types(kinematic_fixed);
+                    self.colliders[c].set_active_collision_types(kinematic_collision_types());
                 }
                 self.held = Some(Held { object, offset });
             }
         } else if !closed && self.held.is_some() {
             self.release();
         }
-        let gap = match &self.held {
-            Some(h) => self.objects[h.object]
-                .spec
-                .grip_half_width
-                .max(MIN_HALF_GAP),
-            None => half_gap(self.opening),
-        };
+        let gap = self.finger_half_gap();
         for (side, c) in [(1.0, self.fingers[0]), (-1.0, self.fingers[1])] {
             self.colliders[c].set_position_wrt_parent(finger_pose(side, gap));
         }
@@ -697,17 +687,9 @@ impl World {
         let within = local.x.abs() <= hx && local.y.abs() <= hy;
         let above = local.z > self.objects[t].spec.support_height;
         let touching = self.objects[s].colliders.iter().any(|c| {
-            self.narrow_phase
-                .contact_pairs_with(*c)
-                .filter(|p| p.has_any_active_contact)
-                .any(|p| {
-                    let other = if p.collider1 == *c {
-                        p.collider2
-                    } else {
-                        p.collider1
-                    };
-                    self.owners.get(&other) == Some(&Owner::Object(t))
-                })
+            self.active_contacts(*c)
+                .iter()
+                .any(|(o, _)| *o == Owner::Object(t))
         });
         within && above && touching
     }
@@ -770,6 +752,12 @@ impl World {
 enum Contact {
     Blocked,
     Failed(String),
+}
+
+/// Contact types for the kinematic gripper and a held object: the defaults plus contacts with
+/// fixed bodies, which rapier skips by default, so that the table and pedestals register.
+fn kinematic_collision_types() -> ActiveCollisionTypes {
+    ActiveCollisionTypes::default() | ActiveCollisionTypes::KINEMATIC_FIXED
 }
 
 fn half_gap(opening: f32) -> f32 {

@@ -38,18 +38,18 @@ async fn the_simulator_steps_through_the_fabric() {
             let reply = robot.step(&episode, Duration::from_secs(10)).await.unwrap();
             assert!(reply.msg.verified, "{:?}", reply.msg);
             assert!(!reply.msg.flags.fallback);
-            episode.step(&reply.action);
+            episode.step(&reply.action());
             let after = episode.robot_state().ee_position;
             for i in 0..3 {
                 let expected = (before[i]
-                    + reply.action.0[i].clamp(-MAX_STEP_TRANSLATION, MAX_STEP_TRANSLATION))
+                    + reply.action().0[i].clamp(-MAX_STEP_TRANSLATION, MAX_STEP_TRANSLATION))
                 .clamp(WORKSPACE_MIN[i], WORKSPACE_MAX[i]);
                 assert!(
                     (after[i] - expected).abs() < 1e-4,
                     "axis {i}: {} -> {}, action {:?}",
                     before[i],
                     after[i],
-                    reply.action
+                    reply.action()
                 );
             }
         }
@@ -106,8 +106,8 @@ async fn the_sampler_serves_the_native_base_policy_to_the_simulator() {
             "{:?}",
             reply.msg
         );
-        seen.insert(reply.action.0.map(f32::to_bits));
-        episode.step(&reply.action);
+        seen.insert(reply.action().0.map(f32::to_bits));
+        episode.step(&reply.action());
     }
     assert!(
         seen.len() > 1,

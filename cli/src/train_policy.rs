@@ -7,14 +7,27 @@
 //! checkpoint. A checkpoint is the policy's checkpoint directory plus `train_state.json`;
 //! `--resume` continues from it with the weights, the step count and the sampling stream
 //! restored (AdamW's moment estimates start afresh).
+//!
+//! A real VLA starts from a vision tower pretrained on web images; ours starts from nothing, and
+//! behaviour cloning alone teaches it to localise objects very slowly (the actions' gradient
+//! reaches the patches only through the decoder's attention). So training adds a pointing
+//! loss, the stand-in for that pretraining: from each patch feature a linear head scores, for
+//! every object in the scene and for the gripper, whether the patch holds its centre, and a
+//! softmax over the patches is trained on the patch the privileged pose projects into. The
+//! A second auxiliary loss teaches the decoder to read that geometry: from the hidden state
+//! the first action token is decoded from, a linear head regresses the privileged offsets the
+//! expert acts on (source minus gripper, target minus source, in decimetres, and whether the
+//! source is held). Both heads are training-only: they are not part of the checkpoint, and a
+//! resumed run starts them afresh. The policy still sees only RGB and the instruction.
 
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
-use candle_core::Device;
-use candle_nn::{Optimizer, VarMap};
+use candle_core::{DType, Device, Module, Tensor, D};
+use candle_nn::{Optimizer, VarBuilder, VarMap};
 use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -24,6 +37,7 @@ use verispace_dataset::{dataset_files, Demo, Reader};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy, PolicyConfig, PolicyInput};
 use verispace_nn::text::TextTokenizer;
+use verispace_sim::render::PinholeCamera;
 
 /// How to train (the `verispace train-policy` flags).
 #[derive(Clone, Debug, Serialize, Deserialize, clap::Args)]
@@ -58,6 +72,12 @@ pub struct TrainPolicyOptions {
     /// Demonstrations held out at the end of each file.
     #[arg(long, default_value_t = 5)]
     pub val_demos: usize,
+    /// Weight of the pointing loss (0 turns it off).
+    #[arg(long, default_value_t = 1.0)]
+    pub pointing_weight: f64,
+    /// Weight of the state-regression loss (0 turns it off).
+    #[arg(long, default_value_t = 1.0)]
+    pub state_weight: f64,
     /// Seed of the batch sampling.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -81,6 +101,8 @@ pub struct TrainPolicyReport {
     pub train_token_accuracy: f32,
     pub val_loss: f32,
     pub val_token_accuracy: f32,
+    /// Fraction of objects (and grippers) whose patch the pointing head picks, last 50 steps.
+    pub train_pointing_accuracy: f32,
     pub seconds: f64,
 }
 
@@ -95,6 +117,137 @@ struct Sample {
     demo: usize,
     t: usize,
     tokens: [u32; ACTION_DIM],
+    /// `(head, patch)`: the patch each visible object's (and the gripper's) centre projects into.
+    points: Vec<(usize, usize)>,
+    /// The privileged state the expert acts on ([`state_target`]), if the file has it.
+    state: Option<[f32; STATE_DIM]>,
+}
+
+/// Values the state head regresses.
+const STATE_DIM: usize = 7;
+
+/// Source minus gripper and target minus source (decimetres, base frame), and 1 when the
+/// source is held: what the expert's action is a function of. The simulator's files list the
+/// source first and the target second; files without privileged state give `None`.
+fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
+    let poses = demo.object_poses.as_ref()?;
+    let ee = demo.ee_pos.as_ref()?[t];
+    let (src, tgt) = (poses[t].first()?, poses[t].get(1)?);
+    let held = demo.held.as_ref().and_then(|h| h[t]) == Some(0);
+    let mut out = [0.0; STATE_DIM];
+    for d in 0..3 {
+        out[d] = (src[d] - ee[d]) * 10.0;
+        out[3 + d] = (tgt[d] - src[d]) * 10.0;
+    }
+    out[6] = held as u8 as f32;
+    Some(out)
+}
+
+/// The state head's mean squared error over the batch's samples that have a state target.
+fn state_loss(
+    head: &candle_nn::Linear,
+    context: &Tensor,
+    batch: &[&Sample],
+) -> anyhow::Result<Tensor> {
+    let rows: Vec<u32> = (0..batch.len() as u32)
+        .filter(|&i| batch[i as usize].state.is_some())
+        .collect();
+    let device = context.device();
+    if rows.is_empty() {
+        return Ok(Tensor::zeros((), DType::F32, device)?);
+    }
+    let targets: Vec<f32> = rows
+        .iter()
+        .flat_map(|&i| batch[i as usize].state.expect("filtered"))
+        .collect();
+    let targets = Tensor::from_vec(targets, (rows.len(), STATE_DIM), device)?;
+    let index = Tensor::from_vec(rows.clone(), rows.len(), device)?;
+    let predicted = head.forward(&context.contiguous()?.index_select(&index, 0)?)?;
+    Ok((predicted - targets)?.sqr()?.mean_all()?)
+}
+
+/// Name of the pointing head that finds the gripper; the other heads are the objects' names.
+const GRIPPER_HEAD: &str = "gripper";
+
+/// The pointing heads: one per object name in the demonstrations, then the gripper.
+fn pointing_heads(demos: &[Demo]) -> Vec<String> {
+    let mut names: Vec<String> = demos
+        .iter()
+        .flat_map(|d| d.object_names.iter().cloned())
+        .collect();
+    names.sort();
+    names.dedup();
+    names.push(GRIPPER_HEAD.to_string());
+    names
+}
+
+/// Where step `t`'s objects and gripper appear on the policy's patch grid, as `(head, patch)`
+/// pairs; points outside the image, and demonstrations without privileged state or
+/// calibration, give none.
+fn points(demo: &Demo, t: usize, heads: &[String], cfg: &PolicyConfig) -> Vec<(usize, usize)> {
+    let (Some(intrinsics), Some(extrinsics)) = (&demo.intrinsics, &demo.extrinsics) else {
+        return Vec::new();
+    };
+    let camera =
+        PinholeCamera::from_calibration(demo.width, demo.height, intrinsics[t], &extrinsics[t]);
+    let grid = cfg.vision.grid();
+    let patch = |p: [f32; 3]| {
+        let (u, v, _) = camera.project(&Point3::from(p))?;
+        let col = (u / demo.width as f32 * grid as f32).floor();
+        let row = (v / demo.height as f32 * grid as f32).floor();
+        let inside = (0.0..grid as f32).contains(&col) && (0.0..grid as f32).contains(&row);
+        inside.then_some(row as usize * grid + col as usize)
+    };
+    let head = |name: &str| heads.iter().position(|h| h == name);
+    let mut out = Vec::new();
+    if let Some(poses) = &demo.object_poses {
+        for (name, pose) in demo.object_names.iter().zip(&poses[t]) {
+            if let (Some(h), Some(p)) = (head(name), patch([pose[0], pose[1], pose[2]])) {
+                out.push((h, p));
+            }
+        }
+    }
+    if let (Some(ee), Some(h)) = (&demo.ee_pos, head(GRIPPER_HEAD)) {
+        if let Some(p) = patch(ee[t]) {
+            out.push((h, p));
+        }
+    }
+    out
+}
+
+/// The pointing loss of a batch (mean negative log-likelihood of the right patch over all
+/// points) and the fraction of points whose patch the head ranks first.
+fn pointing_loss(
+    head: &candle_nn::Linear,
+    patches: &Tensor,
+    batch: &[&Sample],
+) -> anyhow::Result<(Tensor, f32)> {
+    let (b, n_patches, _) = patches.dims3()?;
+    let n_heads = head.weight().dim(0)?;
+    // [b, patches, heads] -> [b * heads, patches]: one distribution over patches per head.
+    let log_p = candle_nn::ops::log_softmax(
+        &head.forward(patches)?.transpose(1, 2)?.contiguous()?,
+        D::Minus1,
+    )?
+    .reshape((b * n_heads, n_patches))?;
+    let mut mask = vec![0f32; b * n_heads * n_patches];
+    let mut n = 0usize;
+    for (i, s) in batch.iter().enumerate() {
+        for &(h, p) in &s.points {
+            mask[(i * n_heads + h) * n_patches + p] = 1.0;
+            n += 1;
+        }
+    }
+    let mask = Tensor::from_vec(mask, (b * n_heads, n_patches), patches.device())?;
+    let loss = ((&log_p * &mask)?.sum_all()? / -(n.max(1) as f64))?;
+    let best: Vec<u32> = log_p.argmax(D::Minus1)?.to_vec1()?;
+    let hits = batch
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| s.points.iter().map(move |&(h, p)| (i, h, p)))
+        .filter(|&(i, h, p)| best[i * n_heads + h] as usize == p)
+        .count();
+    Ok((loss, hits as f32 / n.max(1) as f32))
 }
 
 /// Loaded demonstrations split into training and validation.
@@ -220,6 +373,11 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             .load(options.out.join("model.safetensors"))
             .with_context(|| format!("loading {}/model.safetensors", options.out.display()))?;
     }
+    let heads = pointing_heads(&demos);
+    let pointing_vars = VarMap::new();
+    let aux = VarBuilder::from_varmap(&pointing_vars, DType::F32, &device);
+    let pointing_head = candle_nn::linear(cfg.vision.hidden_size, heads.len(), aux.pp("pointing"))?;
+    let state_head = candle_nn::linear(cfg.decoder.hidden_size, STATE_DIM, aux.pp("state"))?;
     let mut train = Vec::new();
     let mut val = Vec::new();
     for (i, demo) in demos.iter().enumerate() {
@@ -228,6 +386,8 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
                 demo: i,
                 t,
                 tokens: model.action_tokenizer().encode(&Action(*a)),
+                points: points(demo, t, &heads, &cfg),
+                state: state_target(demo, t),
             };
             if held_out[i] {
                 val.push(sample)
@@ -240,8 +400,10 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
 
     let first_step = resume_from.unwrap_or(0);
     let mut rng = StdRng::seed_from_u64(options.seed.wrapping_add(first_step as u64));
+    let mut vars = varmap.all_vars();
+    vars.extend(pointing_vars.all_vars());
     let mut opt = candle_nn::AdamW::new(
-        varmap.all_vars(),
+        vars,
         candle_nn::ParamsAdamW {
             lr: options.lr,
             weight_decay: options.weight_decay,
@@ -258,7 +420,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             .expect("literal template"),
     );
     bar.set_position(first_step as u64);
-    let mut recent: Vec<(f32, f32)> = Vec::new();
+    let mut recent: Vec<(f32, f32, f32)> = Vec::new();
     let mut val_metrics = (f32::NAN, f32::NAN);
     let save = |step: usize, varmap: &VarMap| -> anyhow::Result<()> {
         policy::save_checkpoint(&options.out, &cfg, &text, varmap)?;
@@ -277,15 +439,20 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             .collect();
         let ins = inputs(&model, &data, &batch)?;
         let targets: Vec<_> = batch.iter().map(|s| s.tokens).collect();
-        let (loss, acc) = model.loss(&ins.iter().collect::<Vec<_>>(), &targets)?;
-        opt.backward_step(&loss)?;
-        recent.push((loss.to_scalar()?, acc));
+        let out = model.loss_with_features(&ins.iter().collect::<Vec<_>>(), &targets)?;
+        let (pointing, pointing_acc) = pointing_loss(&pointing_head, &out.patches, &batch)?;
+        let state = state_loss(&state_head, &out.action_context, &batch)?;
+        recent.push((out.loss.to_scalar()?, out.token_accuracy, pointing_acc));
+        let state_value: f32 = state.to_scalar()?;
+        let total = ((out.loss + (pointing * options.pointing_weight)?)?
+            + (state * options.state_weight)?)?;
+        opt.backward_step(&total)?;
         if recent.len() > 50 {
             recent.remove(0);
         }
-        let (l, a) = mean(&recent);
+        let (l, a, pa) = mean(&recent);
         bar.set_message(format!(
-            "loss {l:.3}  token acc {a:.3}  val acc {:.3}",
+            "loss {l:.3}  token acc {a:.3}  pointing acc {pa:.2}  val acc {:.3}",
             val_metrics.1
         ));
         bar.inc(1);
@@ -297,6 +464,8 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
                 step = step + 1,
                 loss = l,
                 token_accuracy = a,
+                pointing_accuracy = pa,
+                state_mse = state_value,
                 val_loss = val_metrics.0,
                 val_token_accuracy = val_metrics.1,
                 "checkpoint"
@@ -307,7 +476,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         val_metrics = evaluate(&model, &data, options.batch)?;
     }
     bar.finish();
-    let (train_loss, train_token_accuracy) = mean(&recent);
+    let (train_loss, train_token_accuracy, train_pointing_accuracy) = mean(&recent);
     Ok(TrainPolicyReport {
         steps: options.steps,
         train_samples: data.train.len(),
@@ -316,14 +485,51 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         train_token_accuracy,
         val_loss: val_metrics.0,
         val_token_accuracy: val_metrics.1,
+        train_pointing_accuracy,
         seconds: started.elapsed().as_secs_f64(),
     })
 }
 
-fn mean(xs: &[(f32, f32)]) -> (f32, f32) {
+fn mean(xs: &[(f32, f32, f32)]) -> (f32, f32, f32) {
     let n = xs.len().max(1) as f32;
     (
         xs.iter().map(|x| x.0).sum::<f32>() / n,
         xs.iter().map(|x| x.1).sum::<f32>() / n,
+        xs.iter().map(|x| x.2).sum::<f32>() / n,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use verispace_sim::{EnvConfig, Task};
+
+    #[test]
+    fn points_land_on_the_patch_that_shows_the_object() {
+        let demo =
+            crate::collect::demonstrate(Task::Carrot, 0, 0.0, &EnvConfig::default()).unwrap();
+        let heads = pointing_heads(std::slice::from_ref(&demo));
+        assert_eq!(heads.last().map(String::as_str), Some(GRIPPER_HEAD));
+        let cfg = PolicyConfig::tiny(1003, action_stats(demo.actions.iter()));
+        let points = points(&demo, 0, &heads, &cfg);
+        // Every object and the gripper are in view at the start.
+        assert_eq!(points.len(), demo.object_names.len() + 1);
+        let carrot = heads.iter().position(|h| h == "carrot").unwrap();
+        let &(_, patch) = points.iter().find(|(h, _)| *h == carrot).unwrap();
+        // The carrot is orange: some pixel of its patch must be.
+        let grid = cfg.vision.grid();
+        let (w, h) = (demo.width, demo.height);
+        let (row, col) = (patch / grid, patch % grid);
+        let rgb = demo.frame_rgb(0);
+        let orange = (row * h / grid..(row + 1) * h / grid).any(|y| {
+            (col * w / grid..(col + 1) * w / grid).any(|x| {
+                let p = &rgb[(y * w + x) * 3..][..3];
+                p[0] > 180 && (60..150).contains(&p[1]) && p[2] < 60
+            })
+        });
+        assert!(
+            orange,
+            "patch {patch} (row {row}, col {col}) shows no carrot"
+        );
+    }
 }

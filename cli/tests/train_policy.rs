@@ -31,6 +31,8 @@ fn training_writes_checkpoints_and_resumes() {
         weight_decay: 0.0,
         checkpoint_every: 2,
         val_demos: 1,
+        pointing_weight: 1.0,
+        state_weight: 1.0,
         seed: 0,
         resume: false,
         progress: false,
@@ -39,6 +41,7 @@ fn training_writes_checkpoints_and_resumes() {
     assert_eq!(report.steps, 4);
     assert!(report.val_samples > 0 && report.train_samples > report.val_samples);
     assert!(report.val_loss.is_finite() && report.train_loss.is_finite());
+    assert!((0.0..=1.0).contains(&report.train_pointing_accuracy));
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(options.out.join("train_state.json")).unwrap(),
     )

@@ -79,6 +79,19 @@ pub struct PolicyInput {
     pub prompt: Vec<u32>,
 }
 
+/// What [`BasePolicy::loss_with_features`] returns.
+pub struct BcOutput {
+    /// The action tokens' mean cross-entropy.
+    pub loss: Tensor,
+    /// The fraction of action tokens predicted exactly.
+    pub token_accuracy: f32,
+    /// The vision tower's patch features, `[batch, patches, vision hidden]`.
+    pub patches: Tensor,
+    /// The decoder's final hidden state at the position that predicts the first action
+    /// token, `[batch, hidden]`: everything the action is decoded from.
+    pub action_context: Tensor,
+}
+
 /// A freshly initialised policy to train, with its weights: the vision tower starts from
 /// sine-cosine position embeddings (see [`crate::vision::sincos_position_embeddings`]).
 pub fn init(
@@ -192,18 +205,21 @@ impl BasePolicy {
         Ok(PolicyInput { pixels, prompt })
     }
 
-    /// Image tokens then prompt tokens, `[batch, patches + prompt_tokens, hidden]`.
-    fn prefix(&self, inputs: &[&PolicyInput], mode: Mode) -> Result<Tensor> {
+    /// Image tokens then prompt tokens, `[batch, patches + prompt_tokens, hidden]`, and the
+    /// vision tower's patch features they were projected from, `[batch, patches, vision hidden]`.
+    fn prefix(&self, inputs: &[&PolicyInput], mode: Mode) -> Result<(Tensor, Tensor)> {
         let pixels = Tensor::stack(&inputs.iter().map(|i| &i.pixels).collect::<Vec<_>>(), 0)?;
-        let image = self
-            .projector
-            .forward(&self.vision.forward_mode(&pixels, mode)?)?;
+        let patches = self.vision.forward_mode(&pixels, mode)?;
+        let image = self.projector.forward(&patches)?;
         let ids: Vec<u32> = inputs
             .iter()
             .flat_map(|i| i.prompt.iter().copied())
             .collect();
         let ids = Tensor::from_vec(ids, (inputs.len(), self.cfg.prompt_tokens), &self.device)?;
-        Tensor::cat(&[&image, &self.decoder.embed(&ids)?], 1)
+        Ok((
+            Tensor::cat(&[&image, &self.decoder.embed(&ids)?], 1)?,
+            patches,
+        ))
     }
 
     /// Teacher-forced cross-entropy of the seven action tokens of `targets` (token ids,
@@ -213,8 +229,19 @@ impl BasePolicy {
         inputs: &[&PolicyInput],
         targets: &[[u32; ACTION_DIM]],
     ) -> Result<(Tensor, f32)> {
+        let out = self.loss_with_features(inputs, targets)?;
+        Ok((out.loss, out.token_accuracy))
+    }
+
+    /// [`Self::loss`] with the features that auxiliary training losses read, all keeping
+    /// their gradients.
+    pub fn loss_with_features(
+        &self,
+        inputs: &[&PolicyInput],
+        targets: &[[u32; ACTION_DIM]],
+    ) -> Result<BcOutput> {
         let b = inputs.len();
-        let prefix = self.prefix(inputs, Mode::Training)?;
+        let (prefix, patches) = self.prefix(inputs, Mode::Training)?;
         let flat: Vec<u32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
         let ids = Tensor::from_vec(flat, (b, ACTION_DIM), &self.device)?;
         // The first six action tokens are inputs; the prefix's last position predicts the first.
@@ -244,7 +271,13 @@ impl BasePolicy {
             .to_dtype(DType::F32)?
             .mean_all()?
             .to_scalar()?;
-        Ok((loss, correct))
+        let action_context = out.hidden.narrow(1, start, 1)?.squeeze(1)?;
+        Ok(BcOutput {
+            loss,
+            token_accuracy: correct,
+            patches,
+            action_context,
+        })
     }
 
     /// `k` actions for one input, each dimension's token sampled from the policy's
@@ -256,7 +289,7 @@ impl BasePolicy {
         temperature: f32,
         rng: &mut impl Rng,
     ) -> std::result::Result<Vec<Action>, PolicyModelError> {
-        let prefix = self.prefix(&[input], Mode::Inference)?;
+        let (prefix, _) = self.prefix(&[input], Mode::Inference)?;
         let mut cache = self.decoder.new_cache();
         let out = self
             .decoder

@@ -72,6 +72,32 @@ impl PinholeCamera {
         }
     }
 
+    /// The camera an observation's calibration describes: intrinsics `[fx, fy, cx, cy]` and the
+    /// camera-to-base transform, 4x4 row-major (as demonstrations store them).
+    pub fn from_calibration(
+        width: usize,
+        height: usize,
+        intrinsics: [f32; 4],
+        extrinsics: &[f32; 16],
+    ) -> PinholeCamera {
+        let m = Matrix3::from_fn(|r, c| extrinsics[r * 4 + c]);
+        let rotation = UnitQuaternion::from_matrix(&m);
+        PinholeCamera {
+            width,
+            height,
+            intrinsics: Intrinsics {
+                fx: intrinsics[0],
+                fy: intrinsics[1],
+                cx: intrinsics[2],
+                cy: intrinsics[3],
+            },
+            cam_to_base: Isometry3::from_parts(
+                Translation3::new(extrinsics[3], extrinsics[7], extrinsics[11]),
+                rotation,
+            ),
+        }
+    }
+
     /// This camera with its pose perturbed: the eye and the look-at point each moved by up to
     /// `metres` on every axis.
     pub fn jittered(config: &CameraConfig, metres: f32, rng: &mut StdRng) -> PinholeCamera {

@@ -116,3 +116,27 @@ fn observations_carry_the_renderer_calibration() {
     verispace_common::validate::check_observation(&obs, &Default::default())
         .expect("the simulator's observations pass the fabric's validation");
 }
+
+#[test]
+fn a_camera_rebuilt_from_its_calibration_projects_the_same() {
+    let mut rng: rand::rngs::StdRng = rand::SeedableRng::seed_from_u64(3);
+    let camera = PinholeCamera::jittered(&CameraConfig::default(), 0.03, &mut rng);
+    let k = camera.intrinsics;
+    let rebuilt = PinholeCamera::from_calibration(
+        camera.width,
+        camera.height,
+        [k.fx, k.fy, k.cx, k.cy],
+        &camera.extrinsics(),
+    );
+    for p in [
+        Point3::new(0.45, -0.1, 0.02),
+        Point3::new(0.3, 0.2, 0.15),
+        Point3::new(0.6, 0.0, 0.0),
+    ] {
+        let (a, b) = (camera.project(&p).unwrap(), rebuilt.project(&p).unwrap());
+        assert!(
+            (a.0 - b.0).abs() < 1e-3 && (a.1 - b.1).abs() < 1e-3 && (a.2 - b.2).abs() < 1e-5,
+            "{a:?} vs {b:?}"
+        );
+    }
+}

@@ -16,7 +16,9 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
+use verispace_common::Action;
 use verispace_dataset::{Demo, Writer};
+use verispace_sim::render::Frame;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 /// Steps kept after the first success.
@@ -105,34 +107,27 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
     Ok(summary)
 }
 
-/// One expert demonstration of `task` from `seed`, executed with `noise` (see the module
-/// documentation), or `None` if the expert failed.
-pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option<Demo> {
+/// Runs the expert on `task` from `seed`, executing its actions with `noise` (see the module
+/// documentation), and calls `visit` at every step with the episode before the step, its
+/// frame and the expert's action. The rollout stops [`STEPS_AFTER_SUCCESS`] steps after the
+/// first success or at the episode limit; returns whether it counts as a demonstration (it
+/// ended in success).
+pub fn run_expert(
+    task: Task,
+    seed: u64,
+    noise: f32,
+    env: &EnvConfig,
+    mut visit: impl FnMut(&Episode, &Frame, &Action),
+) -> bool {
     let mut episode = Episode::new(task, Variant::Nominal, seed, env);
     let mut rng = StdRng::seed_from_u64(seed ^ 0xDA27);
     let unit = Normal::new(0.0f32, 1.0).expect("unit normal");
-    let camera = episode.camera().clone();
-    let k = camera.intrinsics;
-    let names = episode.privileged().names;
-    let (mut rgb, mut depth, mut actions) = (vec![], vec![], vec![]);
-    let (mut ee_pos, mut ee_quat, mut gripper) = (vec![], vec![], vec![]);
-    let (mut poses, mut held) = (vec![], vec![]);
     let mut first_success = None;
-    let mut stopped_after_success = false;
     let mut t = 0;
     while !episode.done() {
         let frame = episode.render();
-        let state = episode.robot_state();
-        let privileged = episode.privileged();
         let action = expert::act(episode.world());
-        rgb.extend_from_slice(&frame.rgb);
-        depth.extend_from_slice(&frame.depth);
-        actions.push(action.0);
-        ee_pos.push(state.ee_position);
-        ee_quat.push(state.ee_orientation);
-        gripper.push(state.gripper);
-        poses.push(privileged.poses);
-        held.push(privileged.held);
+        visit(&episode, &frame, &action);
         let mut executed = action;
         if noise > 0.0 {
             for d in 0..3 {
@@ -145,15 +140,43 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
             first_success = Some(t);
         }
         if first_success.is_some_and(|s| t - s == STEPS_AFTER_SUCCESS) {
-            stopped_after_success = true;
-            break;
+            return true;
         }
         t += 1;
     }
     // An episode that ran to its limit counts only if it ends in success.
-    if !stopped_after_success && !episode.success() {
+    episode.success()
+}
+
+/// One expert demonstration of `task` from `seed`, executed with `noise` (see the module
+/// documentation), or `None` if the expert failed.
+pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option<Demo> {
+    let (mut rgb, mut depth, mut actions) = (vec![], vec![], vec![]);
+    let (mut ee_pos, mut ee_quat, mut gripper) = (vec![], vec![], vec![]);
+    let (mut poses, mut held) = (vec![], vec![]);
+    let mut camera = None;
+    let mut names = Vec::new();
+    let success = run_expert(task, seed, noise, env, |episode, frame, action| {
+        let state = episode.robot_state();
+        let privileged = episode.privileged();
+        if camera.is_none() {
+            camera = Some(episode.camera().clone());
+            names = privileged.names.clone();
+        }
+        rgb.extend_from_slice(&frame.rgb);
+        depth.extend_from_slice(&frame.depth);
+        actions.push(action.0);
+        ee_pos.push(state.ee_position);
+        ee_quat.push(state.ee_orientation);
+        gripper.push(state.gripper);
+        poses.push(privileged.poses);
+        held.push(privileged.held);
+    });
+    if !success {
         return None;
     }
+    let camera = camera.expect("an episode has at least one step");
+    let k = camera.intrinsics;
     let n = actions.len();
     Some(Demo {
         instruction: task.instruction().to_string(),

@@ -84,6 +84,27 @@ impl KvCache {
         self.len() == 0
     }
 
+    /// The cache of the sequences at `rows` of the batch, in that order.
+    pub fn select(&self, rows: &[u32]) -> Result<KvCache> {
+        let device = match self.layers.iter().flatten().next() {
+            Some((k, _)) => k.device().clone(),
+            None => return Ok(self.clone()),
+        };
+        let index = Tensor::from_vec(rows.to_vec(), rows.len(), &device)?;
+        let layers = self
+            .layers
+            .iter()
+            .map(|l| match l {
+                Some((k, v)) => Ok(Some((
+                    k.contiguous()?.index_select(&index, 0)?,
+                    v.contiguous()?.index_select(&index, 0)?,
+                ))),
+                None => Ok(None),
+            })
+            .collect::<Result<_>>()?;
+        Ok(KvCache { layers })
+    }
+
     /// A batch-1 cache repeated `batch` times, so `batch` continuations share one prefix.
     pub fn expand(&self, batch: usize) -> Result<KvCache> {
         let layers = self

@@ -4,15 +4,10 @@
 
 use std::time::Duration;
 
-use candle_core::{DType, Device};
-use candle_nn::{VarBuilder, VarMap};
-use verispace_nn::action_tokenizer::ActionStats;
-use verispace_nn::policy::{self, BasePolicy, PolicyConfig};
-use verispace_nn::text::TextTokenizer;
-
 use verispace_sim::robot::FabricRobot;
 use verispace_sim::world::{MAX_STEP_TRANSLATION, WORKSPACE_MAX, WORKSPACE_MIN};
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
+use verispace_tests::fixtures::random_policy_checkpoint;
 use verispace_tests::harness::Fabric;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -54,26 +49,6 @@ async fn the_simulator_steps_through_the_fabric() {
             }
         }
     }
-}
-
-/// A freshly initialised tiny base policy, saved where the sampler can load it.
-fn random_policy_checkpoint(dir: &std::path::Path) {
-    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let text = TextTokenizer::from_file(&root.join("models/tiny/tokenizer.json"), true).unwrap();
-    let stats = ActionStats {
-        q01: [-0.03, -0.03, -0.03, -0.01, -0.01, -0.25, 0.0],
-        q99: [0.03, 0.03, 0.03, 0.01, 0.01, 0.25, 1.0],
-        mask: [true, true, true, true, true, true, false],
-    };
-    let cfg = PolicyConfig::tiny(text.vocab_size(), stats);
-    let vm = VarMap::new();
-    BasePolicy::new(
-        cfg.clone(),
-        text.clone(),
-        VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-    )
-    .unwrap();
-    policy::save_checkpoint(dir, &cfg, &text, &vm).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -46,10 +46,13 @@ pub fn bradley_terry(scores: &Tensor, pairs: &[(u32, u32)]) -> Result<Tensor> {
     softplus(&margin.neg()?)?.mean_all()
 }
 
-/// Mean cross-entropy of `logits` (`[t, vocab]`) against `targets` (`[t]`, u32 ids).
-pub fn reasoning_cross_entropy(logits: &Tensor, targets: &Tensor) -> Result<Tensor> {
+/// Mean cross-entropy of `logits` (`[t, vocab]`) against `targets` (`[t]`, u32 ids), over the
+/// positions where `mask` (`[t]`, 0 or 1) is 1: padding contributes nothing.
+pub fn reasoning_cross_entropy(logits: &Tensor, targets: &Tensor, mask: &Tensor) -> Result<Tensor> {
     let logp = candle_nn::ops::log_softmax(logits, D::Minus1)?;
-    logp.gather(&targets.unsqueeze(1)?, 1)?.neg()?.mean_all()
+    let picked = logp.gather(&targets.unsqueeze(1)?, 1)?.squeeze(1)?;
+    let count = mask.sum_all()?.to_scalar::<f32>()?.max(1.0);
+    (picked * mask)?.sum_all()?.neg()? / count as f64
 }
 
 #[cfg(test)]
@@ -77,11 +80,26 @@ mod tests {
         let dev = Device::Cpu;
         let logits = Tensor::zeros((3, 10), DType::F32, &dev).unwrap();
         let targets = Tensor::new(&[1u32, 4, 9], &dev).unwrap();
-        let ce: f32 = reasoning_cross_entropy(&logits, &targets)
+        let all = Tensor::ones(3, DType::F32, &dev).unwrap();
+        let ce: f32 = reasoning_cross_entropy(&logits, &targets, &all)
             .unwrap()
             .to_scalar()
             .unwrap();
         assert!((ce - 10f32.ln()).abs() < 1e-5);
+    }
+
+    #[test]
+    fn masked_positions_do_not_count() {
+        let dev = Device::Cpu;
+        // Row 0 predicts its target confidently; row 1 (masked) is badly wrong.
+        let logits = Tensor::new(&[[10f32, 0.0, 0.0], [0.0, 0.0, 10.0]], &dev).unwrap();
+        let targets = Tensor::new(&[0u32, 0], &dev).unwrap();
+        let mask = Tensor::new(&[1f32, 0.0], &dev).unwrap();
+        let ce: f32 = reasoning_cross_entropy(&logits, &targets, &mask)
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(ce < 1e-3, "{ce}");
     }
 
     #[test]

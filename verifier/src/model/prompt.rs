@@ -123,6 +123,41 @@ pub fn build(instruction: &str, reasoning: Reasoning, layout: Layout) -> Prompt 
     Prompt { prefix, candidate }
 }
 
+/// The reasoning annotations of one training example, as the text the model learns to write.
+///
+/// Training attaches them as continuations that branch off the scoring sequence: the shared
+/// steps 1 and 2 continue the shared prefix, and a candidate's step 3 continues that
+/// candidate's sequence after its score position. The score itself never reads the text, so
+/// inference in `prompted` mode needs neither the privileged annotations nor any generation on
+/// the critical path, while the reasoning cross-entropy still shapes the hidden states that
+/// score (the same positions must predict the grounding, the relations and the action's
+/// effect).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ReasoningTargets {
+    /// Steps 1 and 2, after the shared prefix.
+    pub shared: String,
+    /// `(candidate index, step 3)` for the candidates whose step 3 is trained; any subset.
+    pub per_candidate: Vec<(usize, String)>,
+}
+
+impl ReasoningTargets {
+    /// The targets for one observation's `grounding` and `relations` and the `effect`s of some
+    /// of its candidates, `(candidate index, effect)`.
+    pub fn new(
+        grounding: &str,
+        relations: &str,
+        effects: impl IntoIterator<Item = (usize, String)>,
+    ) -> Self {
+        ReasoningTargets {
+            shared: format!(" Step 1: {grounding}\nStep 2: {relations}"),
+            per_candidate: effects
+                .into_iter()
+                .map(|(i, e)| (i, format!(" Step 3: {e}")))
+                .collect(),
+        }
+    }
+}
+
 fn merge_text(segments: &mut Vec<Segment>) {
     let mut out: Vec<Segment> = Vec::with_capacity(segments.len());
     for s in segments.drain(..) {

@@ -22,8 +22,9 @@ use verispace_nn::lora::LoraConfig;
 use verispace_nn::vision::{Projector, VisionConfig, VisionEncoder};
 
 use super::geometry::{back_project, patch_points, DepthRange};
+use super::objective::reasoning_cross_entropy;
 use super::objective::RewardHead;
-use super::prompt::{self, Layout, Reasoning, Segment};
+use super::prompt::{self, Layout, Reasoning, ReasoningTargets, Segment};
 use super::scene::{Aggregation, SceneConfig, SceneEncoder};
 use super::text::TextTokenizer;
 
@@ -49,11 +50,13 @@ pub struct ModelConfig {
 }
 
 impl ModelConfig {
-    /// The CPU configuration: a small ViT and a two-layer decoder, with the paper's token
-    /// layout (one geometry token per patch, 64 GLA seeds, the full prompt).
+    /// The CPU configuration: the base policy's small ViT (128 px, an 8x8 patch grid) and
+    /// two-layer decoder, since the trained verifier starts from the policy's weights, with the
+    /// paper's token layout (one geometry token per patch, GLA seeds for half the patches, the
+    /// full prompt).
     pub fn tiny(vocab_size: usize) -> Self {
         let vision = VisionConfig {
-            image_size: 224,
+            image_size: 128,
             patch_size: 16,
             hidden_size: 64,
             intermediate_size: 128,
@@ -73,7 +76,7 @@ impl ModelConfig {
             pe_frequencies: 6,
             pe_wavelength_m: 2.0,
             pe_hidden: 64,
-            seeds: 64,
+            seeds: 32,
             radius_m: 0.08,
             max_neighbours: 16,
             kernel_hidden: 16,
@@ -187,8 +190,8 @@ pub struct ModelScores {
 pub struct TrainOutput {
     /// `[k]` scores.
     pub scores: Tensor,
-    /// `[k, t, vocab]` logits over the candidate part of the sequence.
-    pub logits: Tensor,
+    /// The mean cross-entropy of the reasoning targets' tokens, when they were given.
+    pub reasoning_loss: Option<Tensor>,
 }
 
 /// The assembled verifier.
@@ -455,16 +458,38 @@ impl VeriSpace {
     }
 
     /// The training forward: the scores of `candidates` as a `[k]` tensor that keeps its
-    /// graph, and the logits at every position of the candidate part (`[k, t, vocab]`), with
-    /// composite kernels so gradients reach the scene encoder, the projector, the LoRA
-    /// adapters and the reward head. The prefix is computed once for all `k`.
-    pub fn forward_train(&self, obs: &Observation, candidates: &[Action]) -> Result<TrainOutput> {
+    /// graph and, with `reasoning`, the cross-entropy of the annotations (see
+    /// [`ReasoningTargets`] for where they attach), with composite kernels so gradients reach
+    /// the scene encoder, the projector, the LoRA adapters and the reward head. The prefix is
+    /// computed once for all `k`.
+    pub fn forward_train(
+        &self,
+        obs: &Observation,
+        candidates: &[Action],
+        reasoning: Option<&ReasoningTargets>,
+    ) -> Result<TrainOutput> {
         let k = candidates.len();
+        if let Some(r) = reasoning {
+            if let Some((i, _)) = r.per_candidate.iter().find(|(i, _)| *i >= k) {
+                candle_core::bail!("a step-3 annotation for candidate {i} of {k}");
+            }
+        }
         let p = prompt::build(&obs.instruction, self.cfg.reasoning, self.cfg.layout);
         let mut cache = self.decoder.new_cache();
         let prefix = self.embed_segments(&p.prefix, obs, None, 1)?;
-        self.decoder
-            .forward(&prefix, &mut cache, false, Mode::Training)?;
+        let out = self
+            .decoder
+            .forward(&prefix, &mut cache, reasoning.is_some(), Mode::Training)?;
+        // (summed cross-entropy, tokens) of every reasoning branch.
+        let mut reasoning_terms: Vec<(Tensor, f32)> = Vec::new();
+        if let Some(r) = reasoning {
+            let last = last_position(out.logits.as_ref().expect("asked for logits"))?;
+            reasoning_terms.push(self.branch_loss(
+                &cache,
+                &last,
+                std::slice::from_ref(&r.shared),
+            )?);
+        }
         let mut cache = cache.expand(k)?;
         let ids: Vec<u32> = candidates
             .iter()
@@ -476,15 +501,82 @@ impl VeriSpace {
         let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
         let out = self
             .decoder
-            .forward(&cand, &mut cache, true, Mode::Training)?;
+            .forward(&cand, &mut cache, reasoning.is_some(), Mode::Training)?;
         let t = out.hidden.dim(1)?;
         let scores = self
             .head
             .forward(&out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?)?;
+        if let Some(r) = reasoning.filter(|r| !r.per_candidate.is_empty()) {
+            let rows: Vec<u32> = r.per_candidate.iter().map(|(i, _)| *i as u32).collect();
+            let index = Tensor::from_vec(rows.clone(), rows.len(), &self.device)?;
+            let last = last_position(out.logits.as_ref().expect("asked for logits"))?
+                .contiguous()?
+                .index_select(&index, 0)?;
+            let texts: Vec<String> = r.per_candidate.iter().map(|(_, t)| t.clone()).collect();
+            reasoning_terms.push(self.branch_loss(&cache.select(&rows)?, &last, &texts)?);
+        }
+        let reasoning_loss = if reasoning_terms.is_empty() {
+            None
+        } else {
+            let tokens: f32 = reasoning_terms.iter().map(|(_, n)| n).sum();
+            let total = reasoning_terms
+                .iter()
+                .map(|(ce, n)| ce * *n as f64)
+                .collect::<Result<Vec<_>>>()?;
+            Some((Tensor::stack(&total, 0)?.sum_all()? / tokens.max(1.0) as f64)?)
+        };
         Ok(TrainOutput {
             scores,
-            logits: out.logits.expect("asked for logits"),
+            reasoning_loss,
         })
+    }
+
+    /// Teacher-forced cross-entropy of `texts`, one per sequence of `cache`, continuing it:
+    /// `last` (`[batch, vocab]`, the logits at the cache's last position) predicts each text's
+    /// first token. Texts are right-padded to one length; causal attention keeps the padding
+    /// from reaching real tokens and the mask keeps it out of the loss. Returns the mean over
+    /// the texts' tokens and their number.
+    fn branch_loss(
+        &self,
+        cache: &KvCache,
+        last: &Tensor,
+        texts: &[String],
+    ) -> Result<(Tensor, f32)> {
+        let ids: Vec<Vec<u32>> = texts
+            .iter()
+            .map(|t| self.text.encode(t).map_err(candle_core::Error::msg))
+            .collect::<Result<_>>()?;
+        let len = ids.iter().map(Vec::len).max().unwrap_or(0);
+        if len == 0 {
+            candle_core::bail!("empty reasoning annotation");
+        }
+        let batch = texts.len();
+        let (mut padded, mut mask) = (
+            Vec::with_capacity(batch * len),
+            Vec::with_capacity(batch * len),
+        );
+        for seq in &ids {
+            for j in 0..len {
+                padded.push(seq.get(j).copied().unwrap_or(0));
+                mask.push(if j < seq.len() { 1f32 } else { 0.0 });
+            }
+        }
+        let targets = Tensor::from_vec(padded, (batch, len), &self.device)?;
+        let mut logits = vec![last.unsqueeze(1)?];
+        if len > 1 {
+            // Every token but the last is input; the branch's positions predict the next one.
+            let inputs = self.decoder.embed(&targets.narrow(1, 0, len - 1)?)?;
+            let out = self
+                .decoder
+                .forward(&inputs, &mut cache.clone(), true, Mode::Training)?;
+            logits.push(out.logits.expect("asked for logits"));
+        }
+        let vocab = last.dim(1)?;
+        let logits = Tensor::cat(&logits, 1)?.reshape((batch * len, vocab))?;
+        let mask = Tensor::from_vec(mask, batch * len, &self.device)?;
+        let tokens = ids.iter().map(Vec::len).sum::<usize>() as f32;
+        let ce = reasoning_cross_entropy(&logits, &targets.reshape(batch * len)?, &mask)?;
+        Ok((ce, tokens))
     }
 
     /// Each candidate scored with its own full sequence, the scene encoded every time: what
@@ -497,6 +589,12 @@ impl VeriSpace {
         }
         Ok(out)
     }
+}
+
+/// The logits at the last position, `[batch, seq, vocab]` to `[batch, vocab]`.
+fn last_position(logits: &Tensor) -> Result<Tensor> {
+    let t = logits.dim(1)?;
+    logits.narrow(1, t - 1, 1)?.squeeze(1)
 }
 
 #[cfg(test)]
@@ -629,12 +727,12 @@ pub(crate) mod tests {
         let c = candidates(4);
         let pairs = [(0u32, 1u32), (0, 2), (3, 1), (3, 2), (0, 3)];
         let loss = || {
-            let out = model.forward_train(&obs, &c).unwrap();
+            let out = model.forward_train(&obs, &c, None).unwrap();
             super::super::objective::bradley_terry(&out.scores, &pairs).unwrap()
         };
         // The training forward scores what inference scores.
         let train = model
-            .forward_train(&obs, &c)
+            .forward_train(&obs, &c, None)
             .unwrap()
             .scores
             .to_vec1::<f32>()
@@ -697,6 +795,85 @@ pub(crate) mod tests {
         }
         let (a, b): (f32, f32) = (l0.to_scalar().unwrap(), l1.to_scalar().unwrap());
         assert!(b < a, "one step lowers the loss: {a} -> {b}");
+    }
+
+    #[test]
+    fn reasoning_branches_leave_the_scores_alone_and_ignore_padding() {
+        let (model, vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        let obs = observation(64, 64);
+        let c = candidates(2);
+        let (short, long) = (
+            "The action keeps it open.".to_string(),
+            "The action moves the gripper 3 cm forward and 2 cm left, and closes it.".to_string(),
+        );
+        let targets = |effects: Vec<String>| {
+            ReasoningTargets::new(
+                "The plate is visible.",
+                "Now the carrot is left of the plate.",
+                effects.into_iter().enumerate(),
+            )
+        };
+        let tokens = |t: &str| model.text.encode(t).unwrap().len() as f32;
+        // The token-weighted loss sum of one forward, and its token count.
+        let total = |cands: &[Action], r: &ReasoningTargets| -> f32 {
+            let out = model.forward_train(&obs, cands, Some(r)).unwrap();
+            let n = tokens(&r.shared) + r.per_candidate.iter().map(|(_, e)| tokens(e)).sum::<f32>();
+            out.reasoning_loss.unwrap().to_scalar::<f32>().unwrap() * n
+        };
+        let both = targets(vec![short.clone(), long.clone()]);
+        let with = model.forward_train(&obs, &c, Some(&both)).unwrap();
+        let without = model.forward_train(&obs, &c, None).unwrap();
+        assert!(without.reasoning_loss.is_none());
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            with.scores.to_vec1().unwrap(),
+            without.scores.to_vec1().unwrap(),
+        );
+        assert!(
+            a.iter().zip(&b).all(|(x, y)| (x - y).abs() <= 1e-5),
+            "{a:?} vs {b:?}"
+        );
+
+        // With S the shared text's loss and c_i each candidate's: the batch gives S + c_0 + c_1,
+        // each alone S + c_i, and candidate 0 twice S + 2 c_0. If the short text's padding
+        // leaked into the batch, the first would not equal the combination of the others.
+        let batch = total(&c, &both);
+        let first_alone = total(&c[..1], &targets(vec![short.clone()]));
+        let second_alone = total(&c[1..], &targets(vec![long.clone()]));
+        let first_twice = total(&[c[0], c[0]], &targets(vec![short.clone(), short.clone()]));
+        let expected = first_twice - first_alone + second_alone;
+        assert!(
+            (batch - expected).abs() <= 1e-3 * batch.abs(),
+            "{batch} vs {expected}"
+        );
+        // Training step 3 of the second candidate only is that candidate's term alone.
+        let only_second = ReasoningTargets {
+            per_candidate: vec![both.per_candidate[1].clone()],
+            ..both.clone()
+        };
+        let subset = total(&c, &only_second);
+        assert!(
+            (subset - second_alone).abs() <= 1e-3 * subset.abs(),
+            "{subset} vs {second_alone}"
+        );
+
+        // The reasoning loss trains the adapters and the scene encoder too.
+        let grads = with.reasoning_loss.unwrap().backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for prefix in ["adapters.", "scene.", "multi_modal_projector."] {
+            assert!(
+                data.iter()
+                    .filter(|(n, _)| n.starts_with(prefix))
+                    .any(|(_, v)| grads.get(v.as_tensor()).is_some_and(|g| g
+                        .abs()
+                        .unwrap()
+                        .sum_all()
+                        .unwrap()
+                        .to_scalar::<f32>()
+                        .unwrap()
+                        > 0.0)),
+                "{prefix}"
+            );
+        }
     }
 
     #[test]

@@ -1,0 +1,671 @@
+//! `verispace train`: the VeriSpace verifier on preference pairs from the base policy's own
+//! samples, built as the paper builds them.
+//!
+//! **Data.** The expert demonstrations are replayed from their seeds (the same rollouts
+//! `verispace collect` writes, DART noise included), so every step comes with the simulator's
+//! privileged state. At every `stride`-th step the base policy samples `N` candidates at
+//! temperature 1 for the frame; each candidate's label is its normalised RMSE to the expert's
+//! action (each dimension divided by the policy's q01..q99 range, [`normalised_rmse`]), and
+//! every pair of the `C(N, 2)` whose RMSEs differ by at least `margin` becomes a preference,
+//! the lower RMSE winning ([`preference_pairs`]); near-ties are dropped, as in RoboMonkey. The
+//! SGAR annotations of the step and of each candidate come from `verispace_sim::annotate`.
+//!
+//! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
+//! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the
+//! policy's shape. Trained: LoRA on the decoder, the 3D modules (`scene.*`), the projector and
+//! the reward head; the vision tower and the decoder's own weights stay frozen.
+//!
+//! **Loss.** Bradley-Terry over all the step's pairs plus `lambda` times the reasoning
+//! cross-entropy (see `verispace_verifier::model::prompt::ReasoningTargets`). All `N`
+//! candidates continue one shared prefix, so no scene is encoded twice. AdamW, linear warm-up
+//! to a constant rate. Validation pair accuracy is measured through the serving path
+//! (`encode_prefix` then `score`) on held-out episodes (other seeds).
+//!
+//! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
+//! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and
+//! `no-sgar` (no reasoning prompt, no reasoning loss).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use candle_nn::{Optimizer, VarMap};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::{Rng, SeedableRng};
+use serde::{Deserialize, Serialize};
+use verispace_common::action::ACTION_DIM;
+use verispace_common::{Action, Observation};
+use verispace_nn::action_tokenizer::ActionStats;
+use verispace_nn::policy::{self, BasePolicy};
+use verispace_sim::{annotate, EnvConfig, Task};
+use verispace_verifier::model::checkpoint;
+use verispace_verifier::model::objective::bradley_terry;
+use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
+use verispace_verifier::model::scene::Aggregation;
+use verispace_verifier::model::verispace::{ModelConfig, VeriSpace};
+
+use crate::collect::run_expert;
+
+/// Seed of each task's first validation episode: far from the training seeds, which count up
+/// from 0 like `verispace collect`'s.
+pub const VAL_FIRST_SEED: u64 = 500_000;
+
+/// The model variants: VeriSpace and the paper's ablations.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelVariant {
+    /// The full model.
+    Verispace,
+    /// RGB only, no 3D anywhere (the RoboMonkey-style verifier, "without 3D input").
+    NoDepth,
+    /// Without the dual-path 3D scene encoding.
+    NoD3se,
+    /// FPS seeds without aggregation.
+    Fps,
+    /// Voxel aggregation.
+    Voxel,
+    /// Without spatially-grounded action reasoning (no prompt, no reasoning loss).
+    NoSgar,
+}
+
+impl ModelVariant {
+    pub fn slug(self) -> &'static str {
+        match self {
+            ModelVariant::Verispace => "verispace",
+            ModelVariant::NoDepth => "no-depth",
+            ModelVariant::NoD3se => "no-d3se",
+            ModelVariant::Fps => "fps",
+            ModelVariant::Voxel => "voxel",
+            ModelVariant::NoSgar => "no-sgar",
+        }
+    }
+
+    /// Applies the variant to the full model's configuration.
+    pub fn apply(self, cfg: &mut ModelConfig) {
+        match self {
+            ModelVariant::Verispace => {}
+            ModelVariant::NoDepth => cfg.use_depth = false,
+            ModelVariant::NoD3se => cfg.scene.d3se = false,
+            ModelVariant::Fps => cfg.scene.aggregation = Aggregation::Fps,
+            ModelVariant::Voxel => cfg.scene.aggregation = Aggregation::Voxel,
+            ModelVariant::NoSgar => cfg.reasoning = Reasoning::Off,
+        }
+    }
+
+    /// Whether the reasoning loss takes part.
+    pub fn reasons(self) -> bool {
+        self != ModelVariant::NoSgar
+    }
+}
+
+/// How to train (the `verispace train` flags).
+#[derive(Clone, Debug, Serialize, Deserialize, clap::Args)]
+pub struct TrainOptions {
+    /// The base policy checkpoint: its samples are the candidates, and the verifier starts
+    /// from its vision tower, projector and decoder.
+    #[arg(long, default_value = "models/policy")]
+    pub policy: PathBuf,
+    /// The checkpoint directory to write (and to resume from).
+    #[arg(long, default_value = "models/verispace")]
+    pub out: PathBuf,
+    /// The model variant (the paper's ablations).
+    #[arg(long, value_enum, default_value = "verispace")]
+    pub variant: ModelVariant,
+    /// Tasks, comma-separated (carrot, eggplant, stack, spoon).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "carrot,eggplant,stack,spoon"
+    )]
+    pub tasks: Vec<Task>,
+    /// Demonstrations per task to train on (seeds from 0).
+    #[arg(long, default_value_t = 24)]
+    pub episodes: usize,
+    /// Held-out demonstrations per task for validation (seeds from 500000).
+    #[arg(long, default_value_t = 3)]
+    pub val_episodes: usize,
+    /// Use every `stride`-th step of each demonstration.
+    #[arg(long, default_value_t = 2)]
+    pub stride: usize,
+    /// Candidates sampled per step (`N`; `C(N, 2)` pairs before near-ties are dropped).
+    #[arg(long, default_value_t = 8)]
+    pub candidates: usize,
+    /// Sampling temperature of the candidates.
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f32,
+    /// Pairs whose normalised RMSEs differ by less than this are near-ties and dropped.
+    #[arg(long, default_value_t = 0.01)]
+    pub margin: f32,
+    /// Noise on the demonstrations' executed translation, metres (as `verispace collect`).
+    #[arg(long, default_value_t = 0.005)]
+    pub noise: f32,
+    /// Optimiser steps in all (a resumed run counts the steps already done).
+    #[arg(long, default_value_t = 1500)]
+    pub steps: usize,
+    /// Timesteps (each with all its candidates and pairs) per optimiser step.
+    #[arg(long, default_value_t = 2)]
+    pub batch: usize,
+    /// Learning rate after the warm-up.
+    #[arg(long, default_value_t = 3e-3)]
+    pub lr: f64,
+    /// Linear warm-up steps.
+    #[arg(long, default_value_t = 50)]
+    pub warmup: usize,
+    /// AdamW's decoupled weight decay.
+    #[arg(long, default_value_t = 0.0)]
+    pub weight_decay: f64,
+    /// Weight of the reasoning cross-entropy (`lambda`).
+    #[arg(long, default_value_t = 0.02)]
+    pub lambda: f64,
+    /// Candidates per timestep whose step-3 reasoning is trained, drawn afresh at every step
+    /// (the cross-entropy of all `N` would cost more than the scoring itself).
+    #[arg(long, default_value_t = 2)]
+    pub reasoning_candidates: usize,
+    /// Steps between checkpoints (and validation).
+    #[arg(long, default_value_t = 250)]
+    pub checkpoint_every: usize,
+    /// Seed of the candidate sampling and of the batch order.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue from the checkpoint in `--out`.
+    #[arg(long)]
+    pub resume: bool,
+    /// Show progress bars on stderr.
+    #[arg(skip = true)]
+    #[serde(skip)]
+    pub progress: bool,
+}
+
+/// What training measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct TrainReport {
+    pub variant: ModelVariant,
+    pub steps: usize,
+    pub train_timesteps: usize,
+    pub train_pairs: usize,
+    pub val_timesteps: usize,
+    pub val_pairs: usize,
+    /// Timesteps left out because every pair was a near-tie.
+    pub tied_timesteps: usize,
+    /// Means over the last 50 steps.
+    pub train_bt_loss: f32,
+    pub train_reasoning_loss: f32,
+    pub train_pair_accuracy: f32,
+    /// Fraction of held-out pairs the served model orders correctly.
+    pub val_pair_accuracy: f32,
+    pub data_seconds: f64,
+    pub train_seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct TrainState {
+    step: usize,
+    options: TrainOptions,
+}
+
+/// One timestep: the observation, the candidates, their preferences and annotations.
+pub struct Example {
+    pub observation: Observation,
+    pub candidates: Vec<Action>,
+    /// `(winner, loser)` indices into `candidates`.
+    pub pairs: Vec<(u32, u32)>,
+    /// SGAR steps 1 and 2 of the observation.
+    pub grounding: String,
+    pub relations: String,
+    /// SGAR step 3 of each candidate.
+    pub effects: Vec<String>,
+}
+
+impl Example {
+    /// The reasoning targets with the step 3 of `count` candidates drawn by `rng`.
+    fn reasoning(&self, count: usize, rng: &mut impl Rng) -> ReasoningTargets {
+        let chosen =
+            rand::seq::index::sample(rng, self.effects.len(), count.min(self.effects.len()));
+        ReasoningTargets::new(
+            &self.grounding,
+            &self.relations,
+            chosen.into_iter().map(|i| (i, self.effects[i].clone())),
+        )
+    }
+}
+
+/// The RMSE between `a` and the expert's `expert`, each dimension divided by its q01..q99
+/// range (the gripper's range is 0..1), so that no dimension's units dominate.
+pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats) -> f32 {
+    let sum: f32 = (0..ACTION_DIM)
+        .map(|d| {
+            let range = if stats.mask[d] {
+                stats.q99[d] - stats.q01[d]
+            } else {
+                1.0
+            };
+            ((a.0[d] - expert.0[d]) / range).powi(2)
+        })
+        .sum();
+    (sum / ACTION_DIM as f32).sqrt()
+}
+
+/// Every pair of `errors`' indices whose errors differ by at least `margin`, as `(winner,
+/// loser)` with the lower error winning.
+pub fn preference_pairs(errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
+    let mut pairs = Vec::new();
+    for i in 0..errors.len() {
+        for j in i + 1..errors.len() {
+            if (errors[i] - errors[j]).abs() >= margin {
+                pairs.push(if errors[i] < errors[j] {
+                    (i as u32, j as u32)
+                } else {
+                    (j as u32, i as u32)
+                });
+            }
+        }
+    }
+    pairs
+}
+
+/// The examples of one task's demonstrations from `seeds` (an episode the expert fails is not
+/// a demonstration and gives none); also returns the number of timesteps left out as all
+/// near-ties.
+pub fn build_examples(
+    policy: &BasePolicy,
+    options: &TrainOptions,
+    task: Task,
+    seeds: impl Iterator<Item = u64>,
+    rng: &mut StdRng,
+    bar: &ProgressBar,
+) -> anyhow::Result<(Vec<Example>, usize)> {
+    let env = EnvConfig::default();
+    let stats = policy.config().action_stats.clone();
+    let mut examples = Vec::new();
+    let mut tied = 0;
+    for seed in seeds {
+        let mut episode_examples = Vec::new();
+        let mut episode_tied = 0;
+        let mut t = 0usize;
+        let mut failure: Option<anyhow::Error> = None;
+        let counted = run_expert(task, seed, options.noise, &env, |episode, frame, expert| {
+            let at = t;
+            t += 1;
+            if failure.is_some() || at % options.stride.max(1) != 0 {
+                return;
+            }
+            let built = (|| -> anyhow::Result<Option<Example>> {
+                let camera = episode.camera();
+                let input =
+                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                let candidates =
+                    policy.sample(&input, options.candidates, options.temperature, rng)?;
+                let errors: Vec<f32> = candidates
+                    .iter()
+                    .map(|c| normalised_rmse(c, expert, &stats))
+                    .collect();
+                let pairs = preference_pairs(&errors, options.margin);
+                if pairs.is_empty() {
+                    return Ok(None);
+                }
+                let notes: Vec<annotate::Annotation> = candidates
+                    .iter()
+                    .map(|c| {
+                        annotate::annotate(task, episode.world(), camera, Some(&frame.depth), c)
+                    })
+                    .collect();
+                Ok(Some(Example {
+                    observation: episode.observation("train", frame, 0),
+                    candidates,
+                    pairs,
+                    grounding: notes[0].grounding.clone(),
+                    relations: notes[0].relations.clone(),
+                    effects: notes.into_iter().map(|n| n.effect).collect(),
+                }))
+            })();
+            match built {
+                Ok(Some(e)) => episode_examples.push(e),
+                Ok(None) => episode_tied += 1,
+                Err(e) => failure = Some(e),
+            }
+        });
+        if let Some(e) = failure {
+            return Err(e.context(format!("{task} seed {seed}")));
+        }
+        if counted {
+            examples.extend(episode_examples);
+            tied += episode_tied;
+        } else {
+            tracing::info!(%task, seed, "the expert failed this episode: not a demonstration");
+        }
+        bar.inc(1);
+    }
+    Ok((examples, tied))
+}
+
+/// The full model's configuration shaped like `policy`: its vision tower and decoder (with
+/// the tiny configuration's LoRA), the scene encoder in their widths, and the variant applied.
+pub fn model_config(policy: &BasePolicy, variant: ModelVariant) -> ModelConfig {
+    let p = policy.config();
+    let mut cfg = ModelConfig::tiny(p.decoder.vocab_size);
+    cfg.vision = p.vision.clone();
+    cfg.decoder = verispace_nn::decoder::DecoderConfig {
+        lora: cfg.decoder.lora.clone(),
+        ..p.decoder.clone()
+    };
+    cfg.scene.vision_width = cfg.vision.hidden_size;
+    cfg.scene.decoder_width = cfg.decoder.hidden_size;
+    variant.apply(&mut cfg);
+    cfg
+}
+
+/// Prefixes of the weights the verifier takes from the base policy.
+const FROM_POLICY: [&str; 3] = ["vision_tower.", "multi_modal_projector.", "language_model."];
+/// Prefixes of the weights training updates; the rest (the vision tower and the decoder's own
+/// weights) stay frozen. The projector starts from the policy's.
+const TRAINED: [&str; 4] = [
+    "scene.",
+    "multi_modal_projector.",
+    "adapters.",
+    "reward_head.",
+];
+
+/// Copies the policy checkpoint's vision tower, projector and decoder into `weights`; every
+/// one must be there with the same shape.
+fn init_from_policy(weights: &VarMap, policy_dir: &Path, device: &Device) -> anyhow::Result<()> {
+    let path = policy_dir.join("model.safetensors");
+    let policy = candle_core::safetensors::load(&path, device)
+        .with_context(|| format!("reading {}", path.display()))?;
+    let data = weights.data().lock().expect("not poisoned");
+    for (name, var) in data.iter() {
+        if !FROM_POLICY.iter().any(|p| name.starts_with(p)) {
+            continue;
+        }
+        let tensor = policy.get(name).with_context(|| {
+            format!(
+                "{} has no {name}: is it a base policy checkpoint?",
+                path.display()
+            )
+        })?;
+        anyhow::ensure!(
+            tensor.dims() == var.dims(),
+            "{name}: the policy has shape {:?}, the verifier {:?}",
+            tensor.dims(),
+            var.dims()
+        );
+        var.set(tensor)?;
+    }
+    Ok(())
+}
+
+/// The fraction of `examples`' pairs the model orders correctly, through the serving path.
+pub fn pair_accuracy(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<f32> {
+    let (mut right, mut all) = (0usize, 0usize);
+    for e in examples {
+        let prefix = model.encode_prefix(&e.observation)?;
+        let scores = model.score(&prefix, &e.candidates)?.scores;
+        right += e
+            .pairs
+            .iter()
+            .filter(|(w, l)| scores[*w as usize] > scores[*l as usize])
+            .count();
+        all += e.pairs.len();
+    }
+    Ok(right as f32 / all.max(1) as f32)
+}
+
+fn bar(len: usize, show: bool, unit: &str) -> ProgressBar {
+    let bar = if show {
+        ProgressBar::new(len as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {unit}  {{msg}}  [{{elapsed}} < {{eta}}]"
+        ))
+        .expect("literal template"),
+    );
+    bar
+}
+
+/// Builds the data, trains (or resumes), and writes the checkpoint to `options.out`.
+pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
+    anyhow::ensure!(
+        options.candidates >= 2,
+        "--candidates must be at least 2 to make pairs"
+    );
+    anyhow::ensure!(options.batch >= 1, "--batch must be at least 1");
+    let device = Device::Cpu;
+    let policy = policy::load_checkpoint(&options.policy, &device)
+        .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
+    let state_path = options.out.join("train_state.json");
+    let resume_from = if options.resume && state_path.exists() {
+        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
+            .with_context(|| format!("reading {}", state_path.display()))?;
+        Some(state.step)
+    } else {
+        None
+    };
+
+    let started = Instant::now();
+    let episodes = options.tasks.len() * (options.episodes + options.val_episodes);
+    let data_bar = bar(episodes, options.progress, "demonstrations");
+    data_bar.set_message("sampling candidates");
+    let mut rng = StdRng::seed_from_u64(options.seed);
+    let (mut train_set, mut val_set, mut tied) = (Vec::new(), Vec::new(), 0);
+    for &task in &options.tasks {
+        let (e, t) = build_examples(
+            &policy,
+            options,
+            task,
+            0..options.episodes as u64,
+            &mut rng,
+            &data_bar,
+        )?;
+        train_set.extend(e);
+        tied += t;
+        let val_seeds = VAL_FIRST_SEED..VAL_FIRST_SEED + options.val_episodes as u64;
+        let (e, t) = build_examples(&policy, options, task, val_seeds, &mut rng, &data_bar)?;
+        val_set.extend(e);
+        tied += t;
+    }
+    data_bar.finish_and_clear();
+    anyhow::ensure!(
+        !train_set.is_empty(),
+        "no training pairs: every timestep was a near-tie"
+    );
+    let data_seconds = started.elapsed().as_secs_f64();
+    tracing::info!(
+        train = train_set.len(),
+        val = val_set.len(),
+        tied,
+        seconds = data_seconds,
+        "preference data built"
+    );
+
+    let cfg = model_config(&policy, options.variant);
+    let stats = policy.config().action_stats.clone();
+    let text = policy.text().clone();
+    let (model, mut weights) = checkpoint::init(cfg, text.clone(), stats.clone(), &device)?;
+    match resume_from {
+        Some(_) => weights
+            .load(options.out.join("model.safetensors"))
+            .with_context(|| format!("loading {}/model.safetensors", options.out.display()))?,
+        None => init_from_policy(&weights, &options.policy, &device)?,
+    }
+    let trainable: Vec<candle_core::Var> = {
+        let data = weights.data().lock().expect("not poisoned");
+        let mut names: Vec<&String> = data
+            .keys()
+            .filter(|n| TRAINED.iter().any(|p| n.starts_with(p)))
+            .collect();
+        names.sort();
+        names.iter().map(|n| data[*n].clone()).collect()
+    };
+    let mut opt = candle_nn::AdamW::new(
+        trainable,
+        candle_nn::ParamsAdamW {
+            lr: options.lr,
+            weight_decay: options.weight_decay,
+            ..Default::default()
+        },
+    )?;
+    let first_step = resume_from.unwrap_or(0);
+    let mut order = StdRng::seed_from_u64(options.seed.wrapping_add(1 + first_step as u64));
+    let train_bar = bar(options.steps, options.progress, "steps");
+    train_bar.set_position(first_step as u64);
+    let save = |step: usize| -> anyhow::Result<()> {
+        checkpoint::save(&options.out, &model, &stats, &text, &weights)?;
+        let state = TrainState {
+            step,
+            options: options.clone(),
+        };
+        std::fs::write(&state_path, serde_json::to_string_pretty(&state)? + "\n")?;
+        Ok(())
+    };
+    let train_started = Instant::now();
+    let mut recent: Vec<[f32; 3]> = Vec::new();
+    let mut val_accuracy = f32::NAN;
+    for step in first_step..options.steps {
+        let lr = options.lr * ((step + 1) as f64 / options.warmup.max(1) as f64).min(1.0);
+        opt.set_learning_rate(lr);
+        let mut losses = Vec::with_capacity(options.batch);
+        let (mut bt_sum, mut ce_sum, mut right, mut pairs) = (0.0, 0.0, 0usize, 0usize);
+        for _ in 0..options.batch {
+            let e = &train_set[order.random_range(0..train_set.len())];
+            let reasoning = options
+                .variant
+                .reasons()
+                .then(|| e.reasoning(options.reasoning_candidates, &mut order));
+            let out = model.forward_train(&e.observation, &e.candidates, reasoning.as_ref())?;
+            let bt = bradley_terry(&out.scores, &e.pairs)?;
+            let scores: Vec<f32> = out.scores.to_vec1()?;
+            right += e
+                .pairs
+                .iter()
+                .filter(|(w, l)| scores[*w as usize] > scores[*l as usize])
+                .count();
+            pairs += e.pairs.len();
+            bt_sum += bt.to_scalar::<f32>()?;
+            let loss = match out.reasoning_loss {
+                Some(ce) => {
+                    ce_sum += ce.to_scalar::<f32>()?;
+                    (bt + (ce * options.lambda)?)?
+                }
+                None => bt,
+            };
+            losses.push(loss);
+        }
+        let loss = (Tensor::stack(&losses, 0)?.sum_all()? / options.batch as f64)?;
+        opt.backward_step(&loss)?;
+        let n = options.batch as f32;
+        recent.push([bt_sum / n, ce_sum / n, right as f32 / pairs.max(1) as f32]);
+        if recent.len() > 50 {
+            recent.remove(0);
+        }
+        let [bt, ce, acc] = mean(&recent);
+        train_bar.set_message(format!(
+            "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
+        ));
+        train_bar.inc(1);
+        if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
+            val_accuracy = pair_accuracy(&model, &val_set)?;
+            save(step + 1)?;
+            tracing::info!(
+                step = step + 1,
+                bt_loss = bt,
+                reasoning_loss = ce,
+                pair_accuracy = acc,
+                val_pair_accuracy = val_accuracy,
+                "checkpoint"
+            );
+        }
+    }
+    if first_step >= options.steps {
+        val_accuracy = pair_accuracy(&model, &val_set)?;
+    }
+    train_bar.finish();
+    let [train_bt_loss, train_reasoning_loss, train_pair_accuracy] = mean(&recent);
+    Ok(TrainReport {
+        variant: options.variant,
+        steps: options.steps,
+        train_timesteps: train_set.len(),
+        train_pairs: train_set.iter().map(|e| e.pairs.len()).sum(),
+        val_timesteps: val_set.len(),
+        val_pairs: val_set.iter().map(|e| e.pairs.len()).sum(),
+        tied_timesteps: tied,
+        train_bt_loss,
+        train_reasoning_loss,
+        train_pair_accuracy,
+        val_pair_accuracy: val_accuracy,
+        data_seconds,
+        train_seconds: train_started.elapsed().as_secs_f64(),
+    })
+}
+
+fn mean(xs: &[[f32; 3]]) -> [f32; 3] {
+    let n = xs.len().max(1) as f32;
+    let mut out = [0.0; 3];
+    for x in xs {
+        for (o, v) in out.iter_mut().zip(x) {
+            *o += v / n;
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn stats() -> ActionStats {
+        ActionStats {
+            q01: [-0.03, -0.03, -0.03, -0.01, -0.01, -0.2, 0.0],
+            q99: [0.03, 0.03, 0.03, 0.01, 0.01, 0.2, 1.0],
+            mask: [true, true, true, true, true, true, false],
+        }
+    }
+
+    #[test]
+    fn rmse_is_normalised_per_dimension() {
+        let expert = Action([0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        // 0.06 m off in x is one full range; so is a flipped gripper.
+        let x_off = Action([-0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
+        let grip_off = Action([0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        let expected = (1.0f32 / 7.0).sqrt();
+        assert!((normalised_rmse(&x_off, &expert, &stats()) - expected).abs() < 1e-6);
+        assert!((normalised_rmse(&grip_off, &expert, &stats()) - expected).abs() < 1e-6);
+        assert_eq!(normalised_rmse(&expert, &expert, &stats()), 0.0);
+    }
+
+    #[test]
+    fn pairs_prefer_the_lower_error_and_drop_near_ties() {
+        let errors = [0.30, 0.10, 0.105, 0.50];
+        let pairs = preference_pairs(&errors, 0.01);
+        // C(4, 2) = 6, minus the (1, 2) near-tie.
+        assert_eq!(pairs.len(), 5);
+        assert!(!pairs.contains(&(1, 2)) && !pairs.contains(&(2, 1)));
+        for (w, l) in &pairs {
+            assert!(errors[*w as usize] < errors[*l as usize]);
+        }
+        assert!(pairs.contains(&(1, 0)) && pairs.contains(&(0, 3)));
+        assert!(preference_pairs(&[0.2, 0.2, 0.2], 0.01).is_empty());
+    }
+
+    #[test]
+    fn every_variant_changes_what_it_names() {
+        let base = ModelConfig::tiny(300);
+        for v in [
+            ModelVariant::NoDepth,
+            ModelVariant::NoD3se,
+            ModelVariant::Fps,
+            ModelVariant::Voxel,
+            ModelVariant::NoSgar,
+        ] {
+            let mut cfg = base.clone();
+            v.apply(&mut cfg);
+            assert_ne!(cfg, base, "{}", v.slug());
+        }
+        assert!(!ModelVariant::NoSgar.reasons() && ModelVariant::NoDepth.reasons());
+    }
+}

@@ -1,0 +1,100 @@
+//! `verispace train` on one short demonstration with a random tiny base policy: preference
+//! pairs are built, the verifier starts from the policy's weights, checkpoints load and
+//! score, `--resume` continues, and the ablation flag changes the trained model.
+
+use candle_core::Device;
+use verispace_cli::train::{train, ModelVariant, TrainOptions};
+use verispace_sim::Task;
+use verispace_tests::fixtures::random_policy_checkpoint;
+use verispace_verifier::model::{checkpoint, prompt::Reasoning};
+
+fn state_step(dir: &std::path::Path) -> u64 {
+    let state: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("train_state.json")).unwrap())
+            .unwrap();
+    state["step"].as_u64().unwrap()
+}
+
+#[test]
+fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
+    let root = std::env::temp_dir().join(format!("verispace-train-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let mut options = TrainOptions {
+        policy: policy_dir.clone(),
+        out: root.join("verispace"),
+        variant: ModelVariant::Verispace,
+        tasks: vec![Task::Carrot],
+        episodes: 1,
+        val_episodes: 1,
+        stride: 6,
+        candidates: 4,
+        temperature: 1.0,
+        margin: 0.01,
+        noise: 0.005,
+        steps: 3,
+        batch: 2,
+        lr: 1e-3,
+        warmup: 1,
+        weight_decay: 0.0,
+        lambda: 0.1,
+        reasoning_candidates: 2,
+        checkpoint_every: 3,
+        seed: 0,
+        resume: false,
+        progress: false,
+    };
+    let report = train(&options).unwrap();
+    assert!(
+        report.train_timesteps > 0 && report.val_timesteps > 0,
+        "{report:?}"
+    );
+    // Up to C(4, 2) = 6 pairs per timestep.
+    assert!(report.train_pairs > 0 && report.train_pairs <= 6 * report.train_timesteps);
+    assert!(report.train_bt_loss.is_finite() && report.train_reasoning_loss > 0.0);
+    assert!((0.0..=1.0).contains(&report.val_pair_accuracy));
+    assert_eq!(state_step(&options.out), 3);
+
+    // The verifier's frozen vision tower is the policy's.
+    let policy_weights =
+        candle_core::safetensors::load(policy_dir.join("model.safetensors"), &Device::Cpu).unwrap();
+    let verifier_weights =
+        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu)
+            .unwrap();
+    let name = "vision_tower.vision_model.embeddings.patch_embedding.weight";
+    let diff: f32 = (&policy_weights[name] - &verifier_weights[name])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert_eq!(diff, 0.0);
+    assert!(verifier_weights.keys().any(|k| k.starts_with("scene.")));
+
+    let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
+    assert_eq!(model.config().reasoning, Reasoning::Prompted);
+    let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
+    options.steps = 5;
+    options.checkpoint_every = 5;
+    options.resume = true;
+    train(&options).unwrap();
+    assert_eq!(state_step(&options.out), 5);
+    assert_ne!(
+        before,
+        std::fs::read(options.out.join("model.safetensors")).unwrap()
+    );
+
+    // The no-SGAR ablation: no reasoning in the prompt, no reasoning loss.
+    options.variant = ModelVariant::NoSgar;
+    options.out = root.join("no-sgar");
+    options.resume = false;
+    options.steps = 2;
+    options.checkpoint_every = 2;
+    let report = train(&options).unwrap();
+    assert_eq!(report.train_reasoning_loss, 0.0);
+    let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
+    assert_eq!(model.config().reasoning, Reasoning::Off);
+    std::fs::remove_dir_all(&root).ok();
+}

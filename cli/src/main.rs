@@ -64,6 +64,16 @@ enum Command {
     /// Train the base policy by behaviour cloning on demonstrations (HDF5), with checkpoints
     /// and resume.
     TrainPolicy(verispace_cli::train_policy::TrainPolicyOptions),
+    /// Train the VeriSpace verifier (or an ablation, `--variant`) on preference pairs from
+    /// the base policy's samples, with SGAR annotations, checkpoints and resume.
+    Train(verispace_cli::train::TrainOptions),
+    /// Run the whole system on this machine (router, sampler with the shipped base policy,
+    /// verifier replicas with the shipped checkpoint, coordinator, simulated robot) and
+    /// compare base and VeriSpace success on the four tasks.
+    Demo(verispace_cli::demo::DemoOptions),
+    /// Measure the paper's tables on the embedded tasks (main, k-scaling, ablations,
+    /// out-of-distribution), with 95 % intervals; writes JSON, Markdown and a PNG.
+    Eval(verispace_cli::eval::EvalOptions),
     /// Benchmarks that run the real processes.
     Bench {
         #[command(subcommand)]
@@ -318,6 +328,26 @@ async fn main() -> anyhow::Result<()> {
                 verispace_cli::train_policy::train_policy(&options)
             })?;
             println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Command::Train(options) => {
+            let report = tokio::task::block_in_place(|| verispace_cli::train::train(&options))?;
+            println!("{}", serde_json::to_string(&report)?);
+            Ok(())
+        }
+        Command::Demo(options) => {
+            let report = verispace_cli::demo::demo(
+                &options,
+                verispace_common::telemetry::shutdown_on_signal(),
+            )
+            .await?;
+            println!("\n{}", report.table());
+            println!("all processes stopped");
+            Ok(())
+        }
+        Command::Eval(options) => {
+            let report = tokio::task::block_in_place(|| verispace_cli::eval::eval(&options))?;
+            print!("{}", report.markdown(&options.tasks));
             Ok(())
         }
         Command::BenchInstrument { which } => run_instrument(which).await,

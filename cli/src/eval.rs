@@ -1,0 +1,510 @@
+//! `verispace eval`: the paper's tables on the embedded tasks, with fixed seeds.
+//!
+//! Every cell runs `episodes` episodes per task on the seeds from
+//! [`crate::bench::sim::EVAL_FIRST_SEED`] (never used for training). At every step the method
+//! picks the action: `base` is the policy alone, greedy (temperature 0, `k = 1`); a verifier
+//! method samples `k` candidates at `--temperature` and sends the verifier's argmax, `k = 1`
+//! being plain sampling. The step time is the decision's compute in this one process: the
+//! policy's sampling, then the verifier's prefix and scoring (the fabric overlaps the prefix
+//! with the sampling; the demo reports the fabric's own latency). Success rates come with 95 %
+//! Wilson intervals.
+//!
+//! Verifier checkpoints live in `--models`: `verispace` for the full model and
+//! `verispace-<variant>` for each ablation (`no-depth` is also the RoboMonkey-style verifier:
+//! the same architecture and training without depth), as `verispace train --variant` writes
+//! them. A table whose checkpoint is missing is an error that names it.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+use verispace_common::Action;
+use verispace_nn::policy::BasePolicy;
+use verispace_sim::{EnvConfig, Episode, Task, Variant};
+use verispace_verifier::model::checkpoint;
+use verispace_verifier::model::verispace::VeriSpace;
+
+use crate::bench::sim::EVAL_FIRST_SEED;
+use crate::train::ModelVariant;
+
+/// The paper's tables.
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "kebab-case")]
+pub enum Table {
+    /// Base (k = 1), RoboMonkey-style (no depth, k = 8) and VeriSpace (k = 8) per task.
+    Main,
+    /// VeriSpace's success and step time over k.
+    KScaling,
+    /// The ablations at k = 8.
+    Ablations,
+    /// Base against VeriSpace (k = 8) on the out-of-distribution variants.
+    Ood,
+}
+
+/// How to evaluate (the `verispace eval` flags).
+#[derive(Clone, Debug, clap::Args)]
+pub struct EvalOptions {
+    /// Episodes per task in every cell.
+    #[arg(long, default_value_t = 50)]
+    pub episodes: usize,
+    /// Tables to produce, comma-separated.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "main,k-scaling,ablations,ood"
+    )]
+    pub tables: Vec<Table>,
+    /// Tasks, comma-separated.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "carrot,eggplant,stack,spoon"
+    )]
+    pub tasks: Vec<Task>,
+    /// The base policy checkpoint.
+    #[arg(long, default_value = "models/policy")]
+    pub policy: PathBuf,
+    /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`).
+    #[arg(long, default_value = "models")]
+    pub models: PathBuf,
+    /// Candidate sampling temperature of the verifier methods.
+    #[arg(long, default_value_t = 1.0)]
+    pub temperature: f32,
+    /// Candidate counts of the k-scaling table, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
+    pub ks: Vec<usize>,
+    /// Write the cells as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write the tables as Markdown here.
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
+    /// Write the k-scaling plot (PNG) here.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Show a progress bar on stderr.
+    #[arg(skip = true)]
+    pub progress: bool,
+}
+
+/// One measured cell.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Cell {
+    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`.
+    pub method: String,
+    pub task: String,
+    /// The simulator variant (`nominal` outside the out-of-distribution table).
+    pub variant: String,
+    pub k: usize,
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    /// 95 % Wilson interval of the success rate.
+    pub ci95: [f64; 2],
+    /// Median decision time per step, milliseconds.
+    pub p50_step_ms: f64,
+}
+
+/// A method: the policy alone, or the policy's `k` samples ranked by a verifier.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Method {
+    Base,
+    Verifier(ModelVariant),
+}
+
+impl Method {
+    pub fn name(self) -> String {
+        match self {
+            Method::Base => "base".into(),
+            Method::Verifier(ModelVariant::Verispace) => "verispace".into(),
+            Method::Verifier(ModelVariant::NoDepth) => "robomonkey".into(),
+            Method::Verifier(v) => format!("verispace-{}", v.slug()),
+        }
+    }
+
+    /// The checkpoint directory of a verifier method under `models`.
+    pub fn checkpoint(self, models: &Path) -> Option<PathBuf> {
+        match self {
+            Method::Base => None,
+            Method::Verifier(ModelVariant::Verispace) => Some(models.join("verispace")),
+            Method::Verifier(v) => Some(models.join(format!("verispace-{}", v.slug()))),
+        }
+    }
+}
+
+/// The 95 % Wilson score interval of `successes` out of `n`.
+pub fn wilson(successes: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let z = 1.959964f64;
+    let (n, p) = (n as f64, successes as f64 / n as f64);
+    let centre = (p + z * z / (2.0 * n)) / (1.0 + z * z / n);
+    let half = z / (1.0 + z * z / n) * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt();
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// What one episode gave: success, and the decision time of each step in milliseconds.
+pub struct EpisodeResult {
+    pub success: bool,
+    pub step_ms: Vec<f64>,
+}
+
+/// Runs one episode of `task` under `variant` from `seed`, choosing each action with
+/// `verifier` over `k` samples at `temperature`, or greedily with the policy alone.
+#[allow(clippy::too_many_arguments)]
+pub fn run_episode(
+    policy: &BasePolicy,
+    verifier: Option<&VeriSpace>,
+    k: usize,
+    temperature: f32,
+    task: Task,
+    variant: Variant,
+    seed: u64,
+    rng: &mut StdRng,
+) -> anyhow::Result<EpisodeResult> {
+    let mut episode = Episode::new(task, variant, seed, &EnvConfig::default());
+    let mut step_ms = Vec::new();
+    while !episode.done() {
+        let frame = episode.render();
+        let observation = verifier.map(|_| episode.observation("eval", &frame, 0));
+        let started = Instant::now();
+        let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+        let action: Action = match (verifier, observation) {
+            (Some(verifier), Some(observation)) => {
+                let candidates = policy.sample(&input, k, temperature, rng)?;
+                let prefix = verifier.encode_prefix(&observation)?;
+                let scores = verifier.score(&prefix, &candidates)?.scores;
+                let best = scores
+                    .iter()
+                    .enumerate()
+                    .max_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|(i, _)| i)
+                    .context("the verifier returned no score")?;
+                candidates[best]
+            }
+            _ => policy.sample(&input, 1, 0.0, rng)?[0],
+        };
+        step_ms.push(started.elapsed().as_secs_f64() * 1e3);
+        episode.step(&action);
+    }
+    Ok(EpisodeResult {
+        success: episode.success(),
+        step_ms,
+    })
+}
+
+/// The median of `xs` (0 when empty).
+fn median(mut xs: Vec<f64>) -> f64 {
+    if xs.is_empty() {
+        return 0.0;
+    }
+    xs.sort_by(f64::total_cmp);
+    xs[xs.len() / 2]
+}
+
+/// The cells each table needs, as `(method, variant, k)`.
+fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
+    use ModelVariant::*;
+    let mut out = Vec::new();
+    for table in &options.tables {
+        match table {
+            Table::Main => {
+                out.push((*table, Method::Base, Variant::Nominal, 1));
+                out.push((*table, Method::Verifier(NoDepth), Variant::Nominal, 8));
+                out.push((*table, Method::Verifier(Verispace), Variant::Nominal, 8));
+            }
+            Table::KScaling => {
+                for &k in &options.ks {
+                    out.push((*table, Method::Verifier(Verispace), Variant::Nominal, k));
+                }
+            }
+            Table::Ablations => {
+                for v in [Verispace, NoDepth, NoD3se, Fps, Voxel, NoSgar] {
+                    out.push((*table, Method::Verifier(v), Variant::Nominal, 8));
+                }
+            }
+            Table::Ood => {
+                for variant in Variant::ALL {
+                    out.push((*table, Method::Base, variant, 1));
+                    out.push((*table, Method::Verifier(Verispace), variant, 8));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Everything an evaluation measured.
+#[derive(Clone, Debug, Serialize)]
+pub struct EvalReport {
+    pub cells: Vec<Cell>,
+    /// Which `(method, variant, k)` each table shows.
+    #[serde(skip)]
+    tables: Vec<(Table, String, String, usize)>,
+}
+
+/// Runs every cell the tables need (each once, however many tables show it).
+pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
+    anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
+    let device = Device::Cpu;
+    let policy = verispace_nn::policy::load_checkpoint(&options.policy, &device)
+        .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
+    let plan = plan(options);
+    let mut distinct: Vec<(Method, Variant, usize)> = Vec::new();
+    for (_, m, v, k) in &plan {
+        if !distinct.contains(&(*m, *v, *k)) {
+            distinct.push((*m, *v, *k));
+        }
+    }
+    let mut verifiers: BTreeMap<Method, VeriSpace> = BTreeMap::new();
+    for (method, _, _) in &distinct {
+        if let (Some(dir), false) = (
+            method.checkpoint(&options.models),
+            verifiers.contains_key(method),
+        ) {
+            let model = checkpoint::load(&dir, &device).with_context(|| {
+                format!(
+                    "the {} verifier: train it with `verispace train --variant <variant> --out {}`",
+                    method.name(),
+                    dir.display()
+                )
+            })?;
+            verifiers.insert(*method, model);
+        }
+    }
+    let total = distinct.len() * options.tasks.len() * options.episodes;
+    let bar = if options.progress {
+        ProgressBar::new(total as u64)
+    } else {
+        ProgressBar::hidden()
+    };
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed} < {eta}]")
+            .expect("literal template"),
+    );
+    let mut cells = Vec::new();
+    for (method, variant, k) in &distinct {
+        for task in &options.tasks {
+            bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
+            // One fixed stream per cell, so a cell's result does not depend on the others.
+            let mut rng = StdRng::seed_from_u64(*k as u64);
+            let (mut successes, mut times) = (0, Vec::new());
+            for i in 0..options.episodes as u64 {
+                let r = run_episode(
+                    &policy,
+                    verifiers.get(method),
+                    *k,
+                    options.temperature,
+                    *task,
+                    *variant,
+                    EVAL_FIRST_SEED + i,
+                    &mut rng,
+                )?;
+                successes += r.success as usize;
+                times.extend(r.step_ms);
+                bar.inc(1);
+            }
+            cells.push(Cell {
+                method: method.name(),
+                task: task.slug().into(),
+                variant: variant.slug().into(),
+                k: *k,
+                episodes: options.episodes,
+                successes,
+                success_rate: successes as f64 / options.episodes as f64,
+                ci95: wilson(successes, options.episodes),
+                p50_step_ms: median(times),
+            });
+            tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, successes, "cell");
+        }
+    }
+    bar.finish_and_clear();
+    let tables = plan
+        .into_iter()
+        .map(|(t, m, v, k)| (t, m.name(), v.slug().to_string(), k))
+        .collect();
+    let report = EvalReport { cells, tables };
+    if let Some(path) = &options.json {
+        std::fs::write(path, serde_json::to_string_pretty(&report.cells)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &options.markdown {
+        std::fs::write(path, report.markdown(&options.tasks))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &options.plot {
+        crate::plot::k_scaling(&report.k_scaling(), path)?;
+    }
+    Ok(report)
+}
+
+/// Pooled over tasks: `(successes, episodes, p50 of the tasks' p50s)`.
+fn pooled<'a>(cells: impl Iterator<Item = &'a Cell>) -> (usize, usize, f64) {
+    let cells: Vec<&Cell> = cells.collect();
+    (
+        cells.iter().map(|c| c.successes).sum(),
+        cells.iter().map(|c| c.episodes).sum(),
+        median(cells.iter().map(|c| c.p50_step_ms).collect()),
+    )
+}
+
+fn percent(successes: usize, n: usize) -> String {
+    let [lo, hi] = wilson(successes, n);
+    format!(
+        "{:.0} % [{:.0}, {:.0}]",
+        100.0 * successes as f64 / n.max(1) as f64,
+        100.0 * lo,
+        100.0 * hi
+    )
+}
+
+/// One point of the k-scaling curve.
+#[derive(Clone, Debug)]
+pub struct ScalingPoint {
+    pub k: usize,
+    pub success_rate: f64,
+    pub ci95: [f64; 2],
+    pub p50_step_ms: f64,
+}
+
+impl EvalReport {
+    fn find(&self, method: &str, variant: &str, k: usize) -> impl Iterator<Item = &Cell> {
+        let (method, variant) = (method.to_string(), variant.to_string());
+        self.cells
+            .iter()
+            .filter(move |c| c.method == method && c.variant == variant && c.k == k)
+    }
+
+    fn rows(&self, table: Table) -> Vec<(String, String, usize)> {
+        self.tables
+            .iter()
+            .filter(|(t, ..)| *t == table)
+            .map(|(_, m, v, k)| (m.clone(), v.clone(), *k))
+            .collect()
+    }
+
+    /// VeriSpace's success (pooled over tasks) and step time for every k measured.
+    pub fn k_scaling(&self) -> Vec<ScalingPoint> {
+        self.rows(Table::KScaling)
+            .into_iter()
+            .map(|(m, v, k)| {
+                let (s, n, ms) = pooled(self.find(&m, &v, k));
+                ScalingPoint {
+                    k,
+                    success_rate: s as f64 / n.max(1) as f64,
+                    ci95: wilson(s, n),
+                    p50_step_ms: ms,
+                }
+            })
+            .collect()
+    }
+
+    /// The tables in Markdown: success with its 95 % interval, per task and pooled.
+    pub fn markdown(&self, tasks: &[Task]) -> String {
+        let mut out = String::new();
+        let task_header = |first: &str| {
+            let mut h = format!("| {first} |");
+            let mut rule = "|---|".to_string();
+            for t in tasks {
+                h += &format!(" {} |", t.slug());
+                rule += "---|";
+            }
+            format!("{h} average | p50 step |\n{rule}---|---|\n")
+        };
+        let row = |label: String, m: &str, v: &str, k: usize| {
+            let mut line = format!("| {label} |");
+            for t in tasks {
+                let c = self.find(m, v, k).find(|c| c.task == t.slug());
+                line += &match c {
+                    Some(c) => format!(" {} |", percent(c.successes, c.episodes)),
+                    None => " - |".into(),
+                };
+            }
+            let (s, n, ms) = pooled(self.find(m, v, k));
+            line + &format!(" {} | {ms:.0} ms |\n", percent(s, n))
+        };
+        for (table, title) in [
+            (Table::Main, "Main table"),
+            (Table::KScaling, "k-scaling (VeriSpace)"),
+            (Table::Ablations, "Ablations (k = 8)"),
+            (Table::Ood, "Out of distribution"),
+        ] {
+            let rows = self.rows(table);
+            if rows.is_empty() {
+                continue;
+            }
+            out += &format!("### {title}\n\n");
+            out += &task_header(if table == Table::Ood {
+                "method, variant"
+            } else {
+                "method"
+            });
+            for (m, v, k) in rows {
+                let label = if table == Table::Ood {
+                    format!("{m} (k = {k}), {v}")
+                } else {
+                    format!("{m} (k = {k})")
+                };
+                out += &row(label, &m, &v, k);
+            }
+            out += "\n";
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_intervals_match_known_values() {
+        // 10 of 20: [0.299, 0.701]; 0 of 10: [0, 0.278].
+        let [lo, hi] = wilson(10, 20);
+        assert!(
+            (lo - 0.2993).abs() < 1e-3 && (hi - 0.7007).abs() < 1e-3,
+            "{lo} {hi}"
+        );
+        let [lo, hi] = wilson(0, 10);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3, "{hi}");
+        assert_eq!(wilson(0, 0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn each_cell_is_planned_once_per_table_and_methods_have_checkpoints() {
+        let options = EvalOptions {
+            episodes: 1,
+            tables: vec![Table::Main, Table::KScaling, Table::Ablations, Table::Ood],
+            tasks: Task::ALL.to_vec(),
+            policy: "p".into(),
+            models: "models".into(),
+            temperature: 1.0,
+            ks: vec![1, 2, 4, 8, 16, 32],
+            json: None,
+            markdown: None,
+            plot: None,
+            progress: false,
+        };
+        let plan = plan(&options);
+        assert_eq!(plan.len(), 3 + 6 + 6 + 2 * Variant::ALL.len());
+        assert!(plan
+            .iter()
+            .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));
+        assert_eq!(
+            Method::Verifier(ModelVariant::NoDepth).checkpoint(Path::new("models")),
+            Some(PathBuf::from("models/verispace-no-depth"))
+        );
+        assert_eq!(Method::Verifier(ModelVariant::NoDepth).name(), "robomonkey");
+        assert_eq!(Method::Base.checkpoint(Path::new("m")), None);
+    }
+}

@@ -1,0 +1,82 @@
+//! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
+//! the documented fields, the Markdown has its tables, and the plot is a PNG.
+
+use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
+use verispace_sim::Task;
+use verispace_tests::fixtures::{random_policy_checkpoint, random_verifier_checkpoint};
+
+#[test]
+fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
+    let root = std::env::temp_dir().join(format!("verispace-eval-{}", std::process::id()));
+    random_policy_checkpoint(&root.join("policy"));
+    // The main table needs the full model and the RoboMonkey-style (no-depth) one.
+    random_verifier_checkpoint(&root.join("models/verispace"));
+    random_verifier_checkpoint(&root.join("models/verispace-no-depth"));
+    let options = EvalOptions {
+        episodes: 1,
+        tables: vec![Table::Main, Table::KScaling],
+        tasks: vec![Task::Stack],
+        policy: root.join("policy"),
+        models: root.join("models"),
+        temperature: 1.0,
+        ks: vec![1, 2],
+        json: Some(root.join("eval.json")),
+        markdown: Some(root.join("eval.md")),
+        plot: Some(root.join("k-scaling.png")),
+        progress: false,
+    };
+    let report = eval(&options).unwrap();
+    // base k=1, robomonkey k=8, verispace k=8, verispace k=1 and k=2.
+    assert_eq!(report.cells.len(), 5, "{:?}", report.cells);
+    let cells: Vec<Cell> =
+        serde_json::from_str(&std::fs::read_to_string(root.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(cells.len(), report.cells.len());
+    for (read, measured) in cells.iter().zip(&report.cells) {
+        assert_eq!(
+            (&read.method, read.k, read.successes),
+            (&measured.method, measured.k, measured.successes)
+        );
+        assert!((read.p50_step_ms - measured.p50_step_ms).abs() < 1e-9);
+    }
+    let raw: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root.join("eval.json")).unwrap()).unwrap();
+    for field in [
+        "method",
+        "task",
+        "k",
+        "episodes",
+        "successes",
+        "success_rate",
+        "p50_step_ms",
+    ] {
+        assert!(raw[0].get(field).is_some(), "{field} missing");
+    }
+    for c in &cells {
+        assert_eq!((c.episodes, c.task.as_str()), (1, "stack"));
+        assert!(c.successes <= 1 && c.p50_step_ms > 0.0);
+        assert!(c.ci95[0] <= c.success_rate && c.success_rate <= c.ci95[1]);
+    }
+    let md = std::fs::read_to_string(root.join("eval.md")).unwrap();
+    assert!(
+        md.contains("### Main table") && md.contains("| robomonkey (k = 8) |"),
+        "{md}"
+    );
+    assert!(
+        md.contains("### k-scaling") && md.contains("| verispace (k = 2) |"),
+        "{md}"
+    );
+    let png = std::fs::read(root.join("k-scaling.png")).unwrap();
+    assert_eq!(&png[..4], b"\x89PNG");
+
+    // A table whose checkpoint is missing is refused, naming it.
+    let err = eval(&EvalOptions {
+        tables: vec![Table::Ablations],
+        json: None,
+        markdown: None,
+        plot: None,
+        ..options
+    })
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("verispace-no-d3se"), "{err:#}");
+    std::fs::remove_dir_all(&root).ok();
+}

@@ -13,11 +13,12 @@
 //! reaches the patches only through the decoder's attention). So training adds a pointing
 //! loss, the stand-in for that pretraining: from each patch feature a linear head scores, for
 //! every object in the scene and for the gripper, whether the patch holds its centre, and a
-//! softmax over the patches is trained on the patch the privileged pose projects into. The
+//! softmax over the patches is trained on the patch the privileged pose projects into, and
+//! a linear read-out of each patch's own grid position keeps "where" in the features too.
 //! A second auxiliary loss teaches the decoder to read that geometry: from the hidden state
 //! the first action token is decoded from, a linear head regresses the privileged offsets the
 //! expert acts on (source minus gripper, target minus source, in decimetres, and whether the
-//! source is held). Both heads are training-only: they are not part of the checkpoint, and a
+//! source is held). These heads are training-only: they are not part of the checkpoint, and a
 //! resumed run starts them afresh. The policy still sees only RGB and the instruction.
 
 use std::path::PathBuf;
@@ -72,6 +73,10 @@ pub struct TrainPolicyOptions {
     /// Demonstrations held out at the end of each file.
     #[arg(long, default_value_t = 5)]
     pub val_demos: usize,
+    /// Standard deviation, in bins, of the Gaussian soft labels of the action tokens (0 trains
+    /// on one-hot labels).
+    #[arg(long, default_value_t = 4.0)]
+    pub label_sigma: f32,
     /// Weight of the pointing loss (0 turns it off).
     #[arg(long, default_value_t = 1.0)]
     pub pointing_weight: f64,
@@ -215,6 +220,22 @@ fn points(demo: &Demo, t: usize, heads: &[String], cfg: &PolicyConfig) -> Vec<(u
     out
 }
 
+/// The mean squared error of a linear read-out of each patch's own grid position (row and
+/// column scaled to -1..1) from its feature. Pointing alone only needs a patch to know what it
+/// shows; the decoder also needs it to say where it is, since its 1-D rotary positions do not
+/// carry the image's columns.
+fn patch_position_loss(head: &candle_nn::Linear, patches: &Tensor) -> anyhow::Result<Tensor> {
+    let (_, n, _) = patches.dims3()?;
+    let grid = (n as f64).sqrt().round() as usize;
+    let scale = |i: usize| 2.0 * i as f32 / (grid.max(2) - 1) as f32 - 1.0;
+    let targets: Vec<f32> = (0..n)
+        .flat_map(|p| [scale(p / grid), scale(p % grid)])
+        .collect();
+    let targets = Tensor::from_vec(targets, (1, n, 2), patches.device())?;
+    let predicted = head.forward(patches)?;
+    Ok(predicted.broadcast_sub(&targets)?.sqr()?.mean_all()?)
+}
+
 /// The pointing loss of a batch (mean negative log-likelihood of the right patch over all
 /// points) and the fraction of points whose patch the head ranks first.
 fn pointing_loss(
@@ -325,15 +346,21 @@ fn inputs(policy: &BasePolicy, data: &Data, batch: &[&Sample]) -> anyhow::Result
         .collect()
 }
 
-fn evaluate(policy: &BasePolicy, data: &Data, batch: usize) -> anyhow::Result<(f32, f32)> {
+fn evaluate(
+    policy: &BasePolicy,
+    data: &Data,
+    batch: usize,
+    label_sigma: f32,
+) -> anyhow::Result<(f32, f32)> {
     let (mut loss, mut acc, mut n) = (0.0, 0.0, 0usize);
     for chunk in data.val.chunks(batch) {
         let refs: Vec<&Sample> = chunk.iter().collect();
         let ins = inputs(policy, data, &refs)?;
         let targets: Vec<_> = chunk.iter().map(|s| s.tokens).collect();
-        let (l, a) = policy.loss(&ins.iter().collect::<Vec<_>>(), &targets)?;
-        loss += l.to_scalar::<f32>()? * chunk.len() as f32;
-        acc += a * chunk.len() as f32;
+        let out =
+            policy.loss_with_features(&ins.iter().collect::<Vec<_>>(), &targets, label_sigma)?;
+        loss += out.loss.to_scalar::<f32>()? * chunk.len() as f32;
+        acc += out.token_accuracy * chunk.len() as f32;
         n += chunk.len();
     }
     Ok((loss / n.max(1) as f32, acc / n.max(1) as f32))
@@ -378,6 +405,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
     let aux = VarBuilder::from_varmap(&pointing_vars, DType::F32, &device);
     let pointing_head = candle_nn::linear(cfg.vision.hidden_size, heads.len(), aux.pp("pointing"))?;
     let state_head = candle_nn::linear(cfg.decoder.hidden_size, STATE_DIM, aux.pp("state"))?;
+    let position_head = candle_nn::linear(cfg.vision.hidden_size, 2, aux.pp("position"))?;
     let mut train = Vec::new();
     let mut val = Vec::new();
     for (i, demo) in demos.iter().enumerate() {
@@ -439,8 +467,13 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             .collect();
         let ins = inputs(&model, &data, &batch)?;
         let targets: Vec<_> = batch.iter().map(|s| s.tokens).collect();
-        let out = model.loss_with_features(&ins.iter().collect::<Vec<_>>(), &targets)?;
+        let out = model.loss_with_features(
+            &ins.iter().collect::<Vec<_>>(),
+            &targets,
+            options.label_sigma,
+        )?;
         let (pointing, pointing_acc) = pointing_loss(&pointing_head, &out.patches, &batch)?;
+        let pointing = (pointing + patch_position_loss(&position_head, &out.patches)?)?;
         let state = state_loss(&state_head, &out.action_context, &batch)?;
         recent.push((out.loss.to_scalar()?, out.token_accuracy, pointing_acc));
         let state_value: f32 = state.to_scalar()?;
@@ -458,7 +491,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         bar.inc(1);
         let done = step + 1 == options.steps;
         if (step + 1) % options.checkpoint_every.max(1) == 0 || done {
-            val_metrics = evaluate(&model, &data, options.batch)?;
+            val_metrics = evaluate(&model, &data, options.batch, options.label_sigma)?;
             save(step + 1, &varmap)?;
             tracing::info!(
                 step = step + 1,
@@ -473,7 +506,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         }
     }
     if first_step >= options.steps {
-        val_metrics = evaluate(&model, &data, options.batch)?;
+        val_metrics = evaluate(&model, &data, options.batch, options.label_sigma)?;
     }
     bar.finish();
     let (train_loss, train_token_accuracy, train_pointing_accuracy) = mean(&recent);

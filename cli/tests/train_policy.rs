@@ -31,6 +31,7 @@ fn training_writes_checkpoints_and_resumes() {
         weight_decay: 0.0,
         checkpoint_every: 2,
         val_demos: 1,
+        label_sigma: 4.0,
         pointing_weight: 1.0,
         state_weight: 1.0,
         seed: 0,

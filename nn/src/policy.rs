@@ -229,16 +229,20 @@ impl BasePolicy {
         inputs: &[&PolicyInput],
         targets: &[[u32; ACTION_DIM]],
     ) -> Result<(Tensor, f32)> {
-        let out = self.loss_with_features(inputs, targets)?;
+        let out = self.loss_with_features(inputs, targets, 0.0)?;
         Ok((out.loss, out.token_accuracy))
     }
 
     /// [`Self::loss`] with the features that auxiliary training losses read, all keeping
-    /// their gradients.
+    /// their gradients. With `label_sigma_bins > 0` each target token's one-hot label is
+    /// replaced by a Gaussian over the neighbouring bins with that standard deviation (the
+    /// "HL-Gauss" classification loss): a prediction one bin off is then nearly right rather
+    /// than as wrong as any other, which lets neighbouring bins share what they learn.
     pub fn loss_with_features(
         &self,
         inputs: &[&PolicyInput],
         targets: &[[u32; ACTION_DIM]],
+        label_sigma_bins: f32,
     ) -> Result<BcOutput> {
         let b = inputs.len();
         let (prefix, patches) = self.prefix(inputs, Mode::Training)?;
@@ -264,7 +268,14 @@ impl BasePolicy {
             .narrow(2, first, BINS)?
             .reshape((b * ACTION_DIM, BINS))?;
         let classes = (ids.to_dtype(DType::I64)? - first as f64)?.reshape(b * ACTION_DIM)?;
-        let loss = candle_nn::loss::cross_entropy(&action_logits, &classes)?;
+        let loss = if label_sigma_bins > 0.0 {
+            let labels = gaussian_labels(targets, first, label_sigma_bins);
+            let labels = Tensor::from_vec(labels, (b * ACTION_DIM, BINS), &self.device)?;
+            let log_p = candle_nn::ops::log_softmax(&action_logits, D::Minus1)?;
+            ((log_p * labels)?.sum(D::Minus1)?.mean_all()? * -1.0)?
+        } else {
+            candle_nn::loss::cross_entropy(&action_logits, &classes)?
+        };
         let predicted = action_logits.argmax(D::Minus1)?.to_dtype(DType::I64)?;
         let correct: f32 = predicted
             .eq(&classes)?
@@ -333,6 +344,21 @@ impl BasePolicy {
             })
             .collect()
     }
+}
+
+/// Row-major `[targets * 7, BINS]` soft labels: for each target token a Gaussian of
+/// `sigma` bins around its bin, truncated to the bins and normalised.
+fn gaussian_labels(targets: &[[u32; ACTION_DIM]], first: usize, sigma: f32) -> Vec<f32> {
+    let mut out = Vec::with_capacity(targets.len() * ACTION_DIM * BINS);
+    for t in targets.iter().flat_map(|t| t.iter()) {
+        let centre = (*t as usize - first) as f32;
+        let row: Vec<f32> = (0..BINS)
+            .map(|j| (-((j as f32 - centre) / sigma).powi(2) / 2.0).exp())
+            .collect();
+        let sum: f32 = row.iter().sum();
+        out.extend(row.iter().map(|v| v / sum));
+    }
+    out
 }
 
 /// An index drawn from `softmax(logits / temperature)`, or the argmax at temperature 0.
@@ -545,6 +571,31 @@ mod tests {
             "a higher temperature spreads the samples"
         );
         assert!(spread(2.0) > 16);
+    }
+
+    #[test]
+    fn gaussian_labels_peak_at_the_target_and_sum_to_one() {
+        let first = 10;
+        let labels = gaussian_labels(
+            &[[first as u32 + 100, first as u32, 10, 11, 12, 13, 14]],
+            first,
+            3.0,
+        );
+        assert_eq!(labels.len(), ACTION_DIM * BINS);
+        for row in labels.chunks(BINS) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        }
+        let row = &labels[..BINS];
+        let peak = row
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .unwrap()
+            .0;
+        assert_eq!(peak, 100);
+        assert!((row[97] - row[103]).abs() < 1e-7 && row[97] < row[100]);
+        // At the edge the truncated Gaussian still peaks on the edge bin.
+        assert!(labels[BINS] > labels[BINS + 1]);
     }
 
     #[test]

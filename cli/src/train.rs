@@ -150,7 +150,7 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 2)]
     pub batch: usize,
     /// Learning rate after the warm-up.
-    #[arg(long, default_value_t = 3e-3)]
+    #[arg(long, default_value_t = 1e-3)]
     pub lr: f64,
     /// Linear warm-up steps.
     #[arg(long, default_value_t = 50)]
@@ -397,20 +397,35 @@ fn init_from_policy(weights: &VarMap, policy_dir: &Path, device: &Device) -> any
     Ok(())
 }
 
-/// The fraction of `examples`' pairs the model orders correctly, through the serving path.
+/// The share of `pairs` that `scores` order correctly, a tie counting half.
+pub fn ordered_share(scores: &[f32], pairs: &[(u32, u32)]) -> f32 {
+    let credit: f32 = pairs
+        .iter()
+        .map(|&(w, l)| {
+            let (w, l) = (scores[w as usize], scores[l as usize]);
+            if w > l {
+                1.0
+            } else if w == l {
+                0.5
+            } else {
+                0.0
+            }
+        })
+        .sum();
+    credit / pairs.len().max(1) as f32
+}
+
+/// The fraction of `examples`' pairs the model orders correctly (ties count half), through the
+/// serving path.
 pub fn pair_accuracy(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<f32> {
-    let (mut right, mut all) = (0usize, 0usize);
+    let (mut right, mut all) = (0.0, 0usize);
     for e in examples {
         let prefix = model.encode_prefix(&e.observation)?;
         let scores = model.score(&prefix, &e.candidates)?.scores;
-        right += e
-            .pairs
-            .iter()
-            .filter(|(w, l)| scores[*w as usize] > scores[*l as usize])
-            .count();
+        right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
         all += e.pairs.len();
     }
-    Ok(right as f32 / all.max(1) as f32)
+    Ok(right / all.max(1) as f32)
 }
 
 fn bar(len: usize, show: bool, unit: &str) -> ProgressBar {
@@ -530,7 +545,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         let lr = options.lr * ((step + 1) as f64 / options.warmup.max(1) as f64).min(1.0);
         opt.set_learning_rate(lr);
         let mut losses = Vec::with_capacity(options.batch);
-        let (mut bt_sum, mut ce_sum, mut right, mut pairs) = (0.0, 0.0, 0usize, 0usize);
+        let (mut bt_sum, mut ce_sum, mut right, mut pairs) = (0.0, 0.0, 0.0, 0usize);
         for _ in 0..options.batch {
             let e = &train_set[order.random_range(0..train_set.len())];
             let reasoning = options
@@ -540,11 +555,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             let out = model.forward_train(&e.observation, &e.candidates, reasoning.as_ref())?;
             let bt = bradley_terry(&out.scores, &e.pairs)?;
             let scores: Vec<f32> = out.scores.to_vec1()?;
-            right += e
-                .pairs
-                .iter()
-                .filter(|(w, l)| scores[*w as usize] > scores[*l as usize])
-                .count();
+            right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
             pairs += e.pairs.len();
             bt_sum += bt.to_scalar::<f32>()?;
             let loss = match out.reasoning_loss {
@@ -559,7 +570,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         let loss = (Tensor::stack(&losses, 0)?.sum_all()? / options.batch as f64)?;
         opt.backward_step(&loss)?;
         let n = options.batch as f32;
-        recent.push([bt_sum / n, ce_sum / n, right as f32 / pairs.max(1) as f32]);
+        recent.push([bt_sum / n, ce_sum / n, right / pairs.max(1) as f32]);
         if recent.len() > 50 {
             recent.remove(0);
         }
@@ -650,6 +661,15 @@ mod tests {
         }
         assert!(pairs.contains(&(1, 0)) && pairs.contains(&(0, 3)));
         assert!(preference_pairs(&[0.2, 0.2, 0.2], 0.01).is_empty());
+    }
+
+    #[test]
+    fn ties_count_half() {
+        let pairs = [(0, 1), (1, 2), (0, 2), (2, 3)];
+        // Right, tied, right, wrong.
+        let share = ordered_share(&[3.0, 1.0, 1.0, 2.0], &pairs);
+        assert!((share - 2.5 / 4.0).abs() < 1e-6, "{share}");
+        assert_eq!(ordered_share(&[0.0; 4], &pairs), 0.5);
     }
 
     #[test]

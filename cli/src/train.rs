@@ -137,6 +137,12 @@ pub struct TrainOptions {
     /// Sampling temperature of the candidates.
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
+    /// Action dimensions the labels compare, comma-separated (0-2 translation, 3-5 roll, pitch,
+    /// yaw, 6 gripper). The default leaves out roll and pitch, which the simulator's expert
+    /// holds level: their q01..q99 range is a token-sized band around 0, so normalising by it
+    /// would let the policy's sampling noise there outweigh centimetres of translation.
+    #[arg(long, value_delimiter = ',', default_value = "0,1,2,5,6")]
+    pub label_dims: Vec<usize>,
     /// Pairs whose normalised RMSEs differ by less than this are near-ties and dropped.
     #[arg(long, default_value_t = 0.01)]
     pub margin: f32,
@@ -233,11 +239,12 @@ impl Example {
     }
 }
 
-/// The RMSE between `a` and the expert's `expert`, each dimension divided by its q01..q99
-/// range (the gripper's range is 0..1), so that no dimension's units dominate.
-pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats) -> f32 {
-    let sum: f32 = (0..ACTION_DIM)
-        .map(|d| {
+/// The RMSE between `a` and the expert's `expert` over the dimensions `dims`, each divided by
+/// its q01..q99 range (the gripper's range is 0..1), so that no dimension's units dominate.
+pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats, dims: &[usize]) -> f32 {
+    let sum: f32 = dims
+        .iter()
+        .map(|&d| {
             let range = if stats.mask[d] {
                 stats.q99[d] - stats.q01[d]
             } else {
@@ -246,7 +253,7 @@ pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats) -> f32 
             ((a.0[d] - expert.0[d]) / range).powi(2)
         })
         .sum();
-    (sum / ACTION_DIM as f32).sqrt()
+    (sum / dims.len().max(1) as f32).sqrt()
 }
 
 /// Every pair of `errors`' indices whose errors differ by at least `margin`, as `(winner,
@@ -301,7 +308,7 @@ pub fn build_examples(
                     policy.sample(&input, options.candidates, options.temperature, rng)?;
                 let errors: Vec<f32> = candidates
                     .iter()
-                    .map(|c| normalised_rmse(c, expert, &stats))
+                    .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
                     .collect();
                 let pairs = preference_pairs(&errors, options.margin);
                 if pairs.is_empty() {
@@ -450,6 +457,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "--candidates must be at least 2 to make pairs"
     );
     anyhow::ensure!(options.batch >= 1, "--batch must be at least 1");
+    anyhow::ensure!(
+        !options.label_dims.is_empty() && options.label_dims.iter().all(|&d| d < ACTION_DIM),
+        "--label-dims must name action dimensions 0..{}, got {:?}",
+        ACTION_DIM - 1,
+        options.label_dims
+    );
     let device = Device::Cpu;
     let policy = policy::load_checkpoint(&options.policy, &device)
         .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
@@ -638,15 +651,23 @@ mod tests {
     }
 
     #[test]
-    fn rmse_is_normalised_per_dimension() {
+    fn rmse_is_normalised_per_dimension_over_the_chosen_ones() {
+        let all: Vec<usize> = (0..ACTION_DIM).collect();
         let expert = Action([0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         // 0.06 m off in x is one full range; so is a flipped gripper.
         let x_off = Action([-0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         let grip_off = Action([0.03, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
         let expected = (1.0f32 / 7.0).sqrt();
-        assert!((normalised_rmse(&x_off, &expert, &stats()) - expected).abs() < 1e-6);
-        assert!((normalised_rmse(&grip_off, &expert, &stats()) - expected).abs() < 1e-6);
-        assert_eq!(normalised_rmse(&expert, &expert, &stats()), 0.0);
+        assert!((normalised_rmse(&x_off, &expert, &stats(), &all) - expected).abs() < 1e-6);
+        assert!((normalised_rmse(&grip_off, &expert, &stats(), &all) - expected).abs() < 1e-6);
+        assert_eq!(normalised_rmse(&expert, &expert, &stats(), &all), 0.0);
+        // A roll the dimensions leave out costs nothing.
+        let rolled = Action([0.03, 0.0, 0.0, 0.01, 0.0, 0.0, 1.0]);
+        assert_eq!(
+            normalised_rmse(&rolled, &expert, &stats(), &[0, 1, 2, 5, 6]),
+            0.0
+        );
+        assert!(normalised_rmse(&rolled, &expert, &stats(), &all) > 0.1);
     }
 
     #[test]

@@ -30,6 +30,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         stride: 6,
         candidates: 4,
         temperature: 1.0,
+        label_dims: vec![0, 1, 2, 5, 6],
         margin: 0.01,
         noise: 0.005,
         steps: 3,

@@ -12,7 +12,6 @@
 
 use std::path::PathBuf;
 
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
@@ -53,14 +52,10 @@ pub struct CollectSummary {
 
 /// Runs the expert and writes the demonstrations.
 pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
-    let bar = if options.progress {
-        ProgressBar::new((options.tasks.len() * options.episodes) as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} demos  {msg}  [{elapsed} < {eta}]")
-            .expect("literal template"),
+    let bar = crate::progress::bar(
+        options.tasks.len() * options.episodes,
+        options.progress,
+        "demos",
     );
     let mut summary = CollectSummary {
         files: vec![],

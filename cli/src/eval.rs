@@ -20,7 +20,6 @@ use std::time::Instant;
 
 use anyhow::Context;
 use candle_core::Device;
-use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
@@ -163,6 +162,7 @@ pub struct EpisodeResult {
 /// `verifier` over `k` samples at `temperature`, or greedily with the policy alone.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
+    env: &EnvConfig,
     policy: &BasePolicy,
     verifier: Option<&VeriSpace>,
     k: usize,
@@ -172,7 +172,7 @@ pub fn run_episode(
     seed: u64,
     rng: &mut StdRng,
 ) -> anyhow::Result<EpisodeResult> {
-    let mut episode = Episode::new(task, variant, seed, &EnvConfig::default());
+    let mut episode = Episode::new(task, variant, seed, env);
     let mut step_ms = Vec::new();
     while !episode.done() {
         let frame = episode.render();
@@ -283,15 +283,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
         }
     }
     let total = distinct.len() * options.tasks.len() * options.episodes;
-    let bar = if options.progress {
-        ProgressBar::new(total as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} episodes  {msg}  [{elapsed} < {eta}]")
-            .expect("literal template"),
-    );
+    let bar = crate::progress::bar(total, options.progress, "episodes");
     let mut cells = Vec::new();
     for (method, variant, k) in &distinct {
         for task in &options.tasks {
@@ -301,6 +293,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             let (mut successes, mut times) = (0, Vec::new());
             for i in 0..options.episodes as u64 {
                 let r = run_episode(
+                    &EnvConfig::default(),
                     &policy,
                     verifiers.get(method),
                     *k,

@@ -8,6 +8,7 @@
 //! - [`demo`]: the whole system with the simulated robot, the README's first command.
 //! - [`eval`]: the paper's tables on the embedded tasks; [`plot`] draws them.
 //! - [`launch`]: starting and supervising processes on one machine.
+//! - [`progress`]: the progress bar, running means and warm-up schedule they share.
 
 pub mod bench;
 pub mod collect;
@@ -15,6 +16,7 @@ pub mod demo;
 pub mod eval;
 pub mod launch;
 pub mod plot;
+pub mod progress;
 pub mod router;
 pub mod train;
 pub mod train_policy;

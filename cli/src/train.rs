@@ -31,7 +31,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use candle_nn::{Optimizer, VarMap};
-use indicatif::{ProgressBar, ProgressStyle};
+use indicatif::ProgressBar;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -47,6 +47,7 @@ use verispace_verifier::model::scene::Aggregation;
 use verispace_verifier::model::verispace::{ModelConfig, VeriSpace};
 
 use crate::collect::run_expert;
+use crate::progress::{bar, warmup_lr, RunningMeans};
 
 /// Seed of each task's first validation episode: far from the training seeds, which count up
 /// from 0 like `verispace collect`'s.
@@ -435,21 +436,6 @@ pub fn pair_accuracy(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<
     Ok(right / all.max(1) as f32)
 }
 
-fn bar(len: usize, show: bool, unit: &str) -> ProgressBar {
-    let bar = if show {
-        ProgressBar::new(len as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template(&format!(
-            "{{bar:40}} {{pos}}/{{len}} {unit}  {{msg}}  [{{elapsed}} < {{eta}}]"
-        ))
-        .expect("literal template"),
-    );
-    bar
-}
-
 /// Builds the data, trains (or resumes), and writes the checkpoint to `options.out`.
 pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     anyhow::ensure!(
@@ -552,11 +538,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         Ok(())
     };
     let train_started = Instant::now();
-    let mut recent: Vec<[f32; 3]> = Vec::new();
+    let mut recent = RunningMeans::<3>::default();
     let mut val_accuracy = f32::NAN;
     for step in first_step..options.steps {
-        let lr = options.lr * ((step + 1) as f64 / options.warmup.max(1) as f64).min(1.0);
-        opt.set_learning_rate(lr);
+        opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
         let mut losses = Vec::with_capacity(options.batch);
         let (mut bt_sum, mut ce_sum, mut right, mut pairs) = (0.0, 0.0, 0.0, 0usize);
         for _ in 0..options.batch {
@@ -584,10 +569,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         opt.backward_step(&loss)?;
         let n = options.batch as f32;
         recent.push([bt_sum / n, ce_sum / n, right / pairs.max(1) as f32]);
-        if recent.len() > 50 {
-            recent.remove(0);
-        }
-        let [bt, ce, acc] = mean(&recent);
+        let [bt, ce, acc] = recent.mean();
         train_bar.set_message(format!(
             "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
         ));
@@ -609,7 +591,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val_accuracy = pair_accuracy(&model, &val_set)?;
     }
     train_bar.finish();
-    let [train_bt_loss, train_reasoning_loss, train_pair_accuracy] = mean(&recent);
+    let [train_bt_loss, train_reasoning_loss, train_pair_accuracy] = recent.mean();
     Ok(TrainReport {
         variant: options.variant,
         steps: options.steps,
@@ -625,17 +607,6 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         data_seconds,
         train_seconds: train_started.elapsed().as_secs_f64(),
     })
-}
-
-fn mean(xs: &[[f32; 3]]) -> [f32; 3] {
-    let n = xs.len().max(1) as f32;
-    let mut out = [0.0; 3];
-    for x in xs {
-        for (o, v) in out.iter_mut().zip(x) {
-            *o += v / n;
-        }
-    }
-    out
 }
 
 #[cfg(test)]

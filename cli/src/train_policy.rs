@@ -27,7 +27,6 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
-use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Point3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -39,6 +38,8 @@ use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy, PolicyConfig, PolicyInput};
 use verispace_nn::text::TextTokenizer;
 use verispace_sim::render::PinholeCamera;
+
+use crate::progress::{bar, warmup_lr, RunningMeans};
 
 /// How to train (the `verispace train-policy` flags).
 #[derive(Clone, Debug, Serialize, Deserialize, clap::Args)]
@@ -438,17 +439,9 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             ..Default::default()
         },
     )?;
-    let bar = if options.progress {
-        ProgressBar::new(options.steps as u64)
-    } else {
-        ProgressBar::hidden()
-    };
-    bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} steps  {msg}  [{elapsed} < {eta}]")
-            .expect("literal template"),
-    );
+    let bar = bar(options.steps, options.progress, "steps");
     bar.set_position(first_step as u64);
-    let mut recent: Vec<(f32, f32, f32)> = Vec::new();
+    let mut recent = RunningMeans::<3>::default();
     let mut val_metrics = (f32::NAN, f32::NAN);
     let save = |step: usize, varmap: &VarMap| -> anyhow::Result<()> {
         policy::save_checkpoint(&options.out, &cfg, &text, varmap)?;
@@ -460,8 +453,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         Ok(())
     };
     for step in first_step..options.steps {
-        let lr = options.lr * ((step + 1) as f64 / options.warmup.max(1) as f64).min(1.0);
-        opt.set_learning_rate(lr);
+        opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
         let batch: Vec<&Sample> = (0..options.batch)
             .map(|_| &data.train[rng.random_range(0..data.train.len())])
             .collect();
@@ -475,15 +467,12 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         let (pointing, pointing_acc) = pointing_loss(&pointing_head, &out.patches, &batch)?;
         let pointing = (pointing + patch_position_loss(&position_head, &out.patches)?)?;
         let state = state_loss(&state_head, &out.action_context, &batch)?;
-        recent.push((out.loss.to_scalar()?, out.token_accuracy, pointing_acc));
+        recent.push([out.loss.to_scalar()?, out.token_accuracy, pointing_acc]);
         let state_value: f32 = state.to_scalar()?;
         let total = ((out.loss + (pointing * options.pointing_weight)?)?
             + (state * options.state_weight)?)?;
         opt.backward_step(&total)?;
-        if recent.len() > 50 {
-            recent.remove(0);
-        }
-        let (l, a, pa) = mean(&recent);
+        let [l, a, pa] = recent.mean();
         bar.set_message(format!(
             "loss {l:.3}  token acc {a:.3}  pointing acc {pa:.2}  val acc {:.3}",
             val_metrics.1
@@ -509,7 +498,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         val_metrics = evaluate(&model, &data, options.batch, options.label_sigma)?;
     }
     bar.finish();
-    let (train_loss, train_token_accuracy, train_pointing_accuracy) = mean(&recent);
+    let [train_loss, train_token_accuracy, train_pointing_accuracy] = recent.mean();
     Ok(TrainPolicyReport {
         steps: options.steps,
         train_samples: data.train.len(),
@@ -521,15 +510,6 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         train_pointing_accuracy,
         seconds: started.elapsed().as_secs_f64(),
     })
-}
-
-fn mean(xs: &[(f32, f32, f32)]) -> (f32, f32, f32) {
-    let n = xs.len().max(1) as f32;
-    (
-        xs.iter().map(|x| x.0).sum::<f32>() / n,
-        xs.iter().map(|x| x.1).sum::<f32>() / n,
-        xs.iter().map(|x| x.2).sum::<f32>() / n,
-    )
 }
 
 #[cfg(test)]

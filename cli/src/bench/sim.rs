@@ -56,16 +56,20 @@ pub fn policy_success(
         let mut successes = 0;
         for i in 0..episodes as u64 {
             let seed = EVAL_FIRST_SEED + i;
-            let mut episode = Episode::new(task, Variant::Nominal, seed, config);
-            while !episode.done() {
-                let frame = episode.render();
-                let input =
-                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                let action = policy.sample(&input, 1, 0.0, &mut rng)?[0];
-                episode.step(&action);
-            }
-            successes += episode.success() as usize;
-            on_episode(task, seed, episode.success());
+            let success = crate::eval::run_episode(
+                config,
+                policy,
+                None,
+                1,
+                0.0,
+                task,
+                Variant::Nominal,
+                seed,
+                &mut rng,
+            )?
+            .success;
+            successes += success as usize;
+            on_episode(task, seed, success);
         }
         out.insert(
             task.slug().to_string(),

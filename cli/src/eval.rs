@@ -81,6 +81,9 @@ pub struct EvalOptions {
     /// Candidate counts of the k-scaling table, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
     pub ks: Vec<usize>,
+    /// Episodes run at once (each on its own thread).
+    #[arg(long, default_value_t = default_workers())]
+    pub workers: usize,
     /// Write the cells as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -93,6 +96,11 @@ pub struct EvalOptions {
     /// Show a progress bar on stderr.
     #[arg(skip = true)]
     pub progress: bool,
+}
+
+/// One worker per core.
+fn default_workers() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 /// One measured cell.
@@ -203,6 +211,46 @@ pub fn run_episode(
     })
 }
 
+/// The sampling stream of the episode from `seed` in a cell of `k` candidates.
+fn episode_stream(k: usize, seed: u64) -> u64 {
+    seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ k as u64
+}
+
+/// Runs `episodes` episodes (`run(i)` for `i` in `0..episodes`) on `workers` threads and
+/// returns their results in episode order; the first error stops the others at their next
+/// episode.
+fn run_episodes<F>(episodes: usize, workers: usize, run: F) -> anyhow::Result<Vec<EpisodeResult>>
+where
+    F: Fn(usize) -> anyhow::Result<EpisodeResult> + Sync,
+{
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    let results: std::sync::Mutex<Vec<Option<anyhow::Result<EpisodeResult>>>> =
+        std::sync::Mutex::new((0..episodes).map(|_| None).collect());
+    std::thread::scope(|scope| {
+        for _ in 0..workers.clamp(1, episodes.max(1)) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                if i >= episodes || failed.load(std::sync::atomic::Ordering::Relaxed) {
+                    break;
+                }
+                let r = run(i);
+                if r.is_err() {
+                    failed.store(true, std::sync::atomic::Ordering::Relaxed);
+                }
+                results.lock().expect("no worker panics holding the lock")[i] = Some(r);
+            });
+        }
+    });
+    let results = results.into_inner().expect("no worker panicked");
+    let mut out = Vec::with_capacity(episodes);
+    for r in results.into_iter().flatten() {
+        out.push(r?);
+    }
+    anyhow::ensure!(out.len() == episodes, "an episode did not run");
+    Ok(out)
+}
+
 /// The median of `xs` (0 when empty).
 fn median(mut xs: Vec<f64>) -> f64 {
     if xs.is_empty() {
@@ -288,10 +336,11 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     for (method, variant, k) in &distinct {
         for task in &options.tasks {
             bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
-            // One fixed stream per cell, so a cell's result does not depend on the others.
-            let mut rng = StdRng::seed_from_u64(*k as u64);
-            let (mut successes, mut times) = (0, Vec::new());
-            for i in 0..options.episodes as u64 {
+            let results = run_episodes(options.episodes, options.workers, |i| {
+                let seed = EVAL_FIRST_SEED + i as u64;
+                // One stream per episode, so no result depends on the other cells, the other
+                // episodes or the number of workers.
+                let mut rng = StdRng::seed_from_u64(episode_stream(*k, seed));
                 let r = run_episode(
                     &EnvConfig::default(),
                     &policy,
@@ -300,13 +349,14 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                     options.temperature,
                     *task,
                     *variant,
-                    EVAL_FIRST_SEED + i,
+                    seed,
                     &mut rng,
-                )?;
-                successes += r.success as usize;
-                times.extend(r.step_ms);
+                );
                 bar.inc(1);
-            }
+                r
+            })?;
+            let successes = results.iter().filter(|r| r.success).count();
+            let times: Vec<f64> = results.into_iter().flat_map(|r| r.step_ms).collect();
             cells.push(Cell {
                 method: method.name(),
                 task: task.slug().into(),
@@ -474,6 +524,26 @@ mod tests {
     }
 
     #[test]
+    fn parallel_episodes_come_back_in_order_and_an_error_is_reported() {
+        let ok = |i: usize| {
+            Ok(EpisodeResult {
+                success: i % 2 == 0,
+                step_ms: vec![i as f64],
+            })
+        };
+        let results = run_episodes(7, 3, ok).unwrap();
+        let order: Vec<f64> = results.iter().map(|r| r.step_ms[0]).collect();
+        assert_eq!(order, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        let err = run_episodes(7, 3, |i| {
+            anyhow::ensure!(i != 4, "episode {i} failed");
+            ok(i)
+        })
+        .err()
+        .expect("episode 4 fails");
+        assert_eq!(err.to_string(), "episode 4 failed");
+    }
+
+    #[test]
     fn each_cell_is_planned_once_per_table_and_methods_have_checkpoints() {
         let options = EvalOptions {
             episodes: 1,
@@ -483,6 +553,7 @@ mod tests {
             models: "models".into(),
             temperature: 1.0,
             ks: vec![1, 2, 4, 8, 16, 32],
+            workers: 1,
             json: None,
             markdown: None,
             plot: None,

@@ -11,15 +11,16 @@
 //! A real VLA starts from a vision tower pretrained on web images; ours starts from nothing, and
 //! behaviour cloning alone teaches it to localise objects very slowly (the actions' gradient
 //! reaches the patches only through the decoder's attention). So training adds a pointing
-//! loss, the stand-in for that pretraining: from each patch feature a linear head scores, for
-//! every object in the scene and for the gripper, whether the patch holds its centre, and a
-//! softmax over the patches is trained on the patch the privileged pose projects into, and
-//! a linear read-out of each patch's own grid position keeps "where" in the features too.
-//! A second auxiliary loss teaches the decoder to read that geometry: from the hidden state
-//! the first action token is decoded from, a linear head regresses the privileged offsets the
-//! expert acts on (source minus gripper, target minus source, in decimetres, and whether the
-//! source is held). These heads are training-only: they are not part of the checkpoint, and a
-//! resumed run starts them afresh. The policy still sees only RGB and the instruction.
+//! loss, the stand-in for that pretraining: channel `i` of the policy's keypoint layer is
+//! trained, by a softmax over the patches, on the patch that the privileged pose of object
+//! name `i` (or of the gripper) projects into, and a linear read-out of each patch's own grid
+//! position keeps "where" in the patch features too. A second auxiliary loss teaches the
+//! decoder to read that geometry: from the hidden state at each of the seven action positions,
+//! a linear head regresses the privileged quantities the expert acts on, standardised per
+//! dimension (source minus gripper, target minus source, whether the source is held, and the
+//! current phase's goal minus gripper). The read-out and state heads are training-only: they
+//! are not part of the checkpoint, and a resumed run starts them afresh. The policy still sees
+//! only RGB and the instruction.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -130,11 +131,12 @@ struct Sample {
 }
 
 /// Values the state head regresses.
-const STATE_DIM: usize = 7;
+const STATE_DIM: usize = 10;
 
-/// Source minus gripper and target minus source (decimetres, base frame), and 1 when the
-/// source is held: what the expert's action is a function of. The simulator's files list the
-/// source first and the target second; files without privileged state give `None`.
+/// Source minus gripper and target minus source (decimetres, base frame), 1 when the source is
+/// held, and the goal of the current phase minus the gripper (the source before the grasp, the
+/// target while it is held): what the expert's action is a function of. The simulator's files
+/// list the source first and the target second; files without privileged state give `None`.
 fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
     let poses = demo.object_poses.as_ref()?;
     let ee = demo.ee_pos.as_ref()?[t];
@@ -144,32 +146,62 @@ fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
     for d in 0..3 {
         out[d] = (src[d] - ee[d]) * 10.0;
         out[3 + d] = (tgt[d] - src[d]) * 10.0;
+        let goal = if held { tgt[d] } else { src[d] };
+        out[7 + d] = (goal - ee[d]) * 10.0;
     }
     out[6] = held as u8 as f32;
     Some(out)
 }
 
-/// The state head's mean squared error over the batch's samples that have a state target.
+/// The state head's mean squared error, from every action position of `context` (`[batch, 7,
+/// hidden]`), over the batch's samples that have a state target. The targets are standardised
+/// per dimension with `scale` (their standard deviations over the training samples), so that
+/// the small offsets the approach depends on (source minus gripper, a few centimetres) weigh as
+/// much as the large ones (target minus source).
 fn state_loss(
     head: &candle_nn::Linear,
     context: &Tensor,
     batch: &[&Sample],
-) -> anyhow::Result<Tensor> {
+    scale: &[f32; STATE_DIM],
+) -> anyhow::Result<(Tensor, Vec<f32>)> {
     let rows: Vec<u32> = (0..batch.len() as u32)
         .filter(|&i| batch[i as usize].state.is_some())
         .collect();
     let device = context.device();
     if rows.is_empty() {
-        return Ok(Tensor::zeros((), DType::F32, device)?);
+        return Ok((Tensor::zeros((), DType::F32, device)?, Vec::new()));
     }
     let targets: Vec<f32> = rows
         .iter()
-        .flat_map(|&i| batch[i as usize].state.expect("filtered"))
+        .flat_map(|&i| {
+            let state = batch[i as usize].state.expect("filtered");
+            (0..STATE_DIM).map(move |d| state[d] / scale[d])
+        })
         .collect();
-    let targets = Tensor::from_vec(targets, (rows.len(), STATE_DIM), device)?;
+    let targets = Tensor::from_vec(targets, (rows.len(), 1, STATE_DIM), device)?;
     let index = Tensor::from_vec(rows.clone(), rows.len(), device)?;
     let predicted = head.forward(&context.contiguous()?.index_select(&index, 0)?)?;
-    Ok((predicted - targets)?.sqr()?.mean_all()?)
+    let per_dim = predicted
+        .broadcast_sub(&targets)?
+        .sqr()?
+        .mean((0, 1))?;
+    Ok((per_dim.mean_all()?, per_dim.to_vec1()?))
+}
+
+/// Per-dimension standard deviations of the samples' state targets (1 where there are none
+/// or a dimension does not vary).
+fn state_scale(samples: &[Sample]) -> [f32; STATE_DIM] {
+    let states: Vec<&[f32; STATE_DIM]> = samples.iter().filter_map(|s| s.state.as_ref()).collect();
+    let n = states.len().max(1) as f32;
+    let mut scale = [1.0; STATE_DIM];
+    for (d, out) in scale.iter_mut().enumerate() {
+        let mean = states.iter().map(|s| s[d]).sum::<f32>() / n;
+        let var = states.iter().map(|s| (s[d] - mean).powi(2)).sum::<f32>() / n;
+        if var > 1e-8 {
+            *out = var.sqrt();
+        }
+    }
+    scale
 }
 
 /// Name of the pointing head that finds the gripper; the other heads are the objects' names.
@@ -238,20 +270,14 @@ fn patch_position_loss(head: &candle_nn::Linear, patches: &Tensor) -> anyhow::Re
 }
 
 /// The pointing loss of a batch (mean negative log-likelihood of the right patch over all
-/// points) and the fraction of points whose patch the head ranks first.
-fn pointing_loss(
-    head: &candle_nn::Linear,
-    patches: &Tensor,
-    batch: &[&Sample],
-) -> anyhow::Result<(Tensor, f32)> {
-    let (b, n_patches, _) = patches.dims3()?;
-    let n_heads = head.weight().dim(0)?;
-    // [b, patches, heads] -> [b * heads, patches]: one distribution over patches per head.
-    let log_p = candle_nn::ops::log_softmax(
-        &head.forward(patches)?.transpose(1, 2)?.contiguous()?,
-        D::Minus1,
-    )?
-    .reshape((b * n_heads, n_patches))?;
+/// points) and the fraction of points whose patch the keypoint channel ranks first.
+/// `keypoint_logits` is the policy's `[batch, keypoints, patches]`; channel `i` is trained on
+/// pointing head `i`, and channels past the heads stay free.
+fn pointing_loss(keypoint_logits: &Tensor, batch: &[&Sample]) -> anyhow::Result<(Tensor, f32)> {
+    let (b, n_heads, n_patches) = keypoint_logits.dims3()?;
+    // One distribution over patches per channel.
+    let log_p = candle_nn::ops::log_softmax(keypoint_logits, D::Minus1)?
+        .reshape((b * n_heads, n_patches))?;
     let mut mask = vec![0f32; b * n_heads * n_patches];
     let mut n = 0usize;
     for (i, s) in batch.iter().enumerate() {
@@ -260,7 +286,7 @@ fn pointing_loss(
             n += 1;
         }
     }
-    let mask = Tensor::from_vec(mask, (b * n_heads, n_patches), patches.device())?;
+    let mask = Tensor::from_vec(mask, (b * n_heads, n_patches), keypoint_logits.device())?;
     let loss = ((&log_p * &mask)?.sum_all()? / -(n.max(1) as f64))?;
     let best: Vec<u32> = log_p.argmax(D::Minus1)?.to_vec1()?;
     let hits = batch
@@ -402,9 +428,16 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             .with_context(|| format!("loading {}/model.safetensors", options.out.display()))?;
     }
     let heads = pointing_heads(&demos);
-    let pointing_vars = VarMap::new();
-    let aux = VarBuilder::from_varmap(&pointing_vars, DType::F32, &device);
-    let pointing_head = candle_nn::linear(cfg.vision.hidden_size, heads.len(), aux.pp("pointing"))?;
+    anyhow::ensure!(
+        heads.len() <= cfg.keypoints,
+        "the demonstrations name {} objects and the gripper, {} in all, but the policy has {} \
+         keypoint channels to point at them with",
+        heads.len() - 1,
+        heads.len(),
+        cfg.keypoints
+    );
+    let aux_vars = VarMap::new();
+    let aux = VarBuilder::from_varmap(&aux_vars, DType::F32, &device);
     let state_head = candle_nn::linear(cfg.decoder.hidden_size, STATE_DIM, aux.pp("state"))?;
     let position_head = candle_nn::linear(cfg.vision.hidden_size, 2, aux.pp("position"))?;
     let mut train = Vec::new();
@@ -425,12 +458,13 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             }
         }
     }
+    let scale = state_scale(&train);
     let data = Data { demos, train, val };
 
     let first_step = resume_from.unwrap_or(0);
     let mut rng = StdRng::seed_from_u64(options.seed.wrapping_add(first_step as u64));
     let mut vars = varmap.all_vars();
-    vars.extend(pointing_vars.all_vars());
+    vars.extend(aux_vars.all_vars());
     let mut opt = candle_nn::AdamW::new(
         vars,
         candle_nn::ParamsAdamW {
@@ -464,9 +498,9 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             &targets,
             options.label_sigma,
         )?;
-        let (pointing, pointing_acc) = pointing_loss(&pointing_head, &out.patches, &batch)?;
+        let (pointing, pointing_acc) = pointing_loss(&out.keypoint_logits, &batch)?;
         let pointing = (pointing + patch_position_loss(&position_head, &out.patches)?)?;
-        let state = state_loss(&state_head, &out.action_context, &batch)?;
+        let (state, state_per_dim) = state_loss(&state_head, &out.action_context, &batch, &scale)?;
         recent.push([out.loss.to_scalar()?, out.token_accuracy, pointing_acc]);
         let state_value: f32 = state.to_scalar()?;
         let total = ((out.loss + (pointing * options.pointing_weight)?)?
@@ -488,6 +522,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
                 token_accuracy = a,
                 pointing_accuracy = pa,
                 state_mse = state_value,
+                state_mse_per_dim = ?state_per_dim,
                 val_loss = val_metrics.0,
                 val_token_accuracy = val_metrics.1,
                 "checkpoint"
@@ -516,6 +551,41 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
 mod tests {
     use super::*;
     use verispace_sim::{EnvConfig, Task};
+
+    #[test]
+    fn the_goal_offset_follows_the_phase_and_the_scale_standardises() {
+        let demo =
+            crate::collect::demonstrate(Task::Carrot, 0, 0.0, &EnvConfig::default()).unwrap();
+        let held = demo.held.as_ref().unwrap();
+        let grasp = held.iter().position(|h| *h == Some(0)).expect("the expert grasps");
+        let before = state_target(&demo, 0).unwrap();
+        let during = state_target(&demo, grasp).unwrap();
+        // Before the grasp the goal is the source, while it is held the target.
+        assert_eq!(before[6], 0.0);
+        assert_eq!(&before[7..10], &before[0..3]);
+        assert_eq!(during[6], 1.0);
+        for d in 0..3 {
+            let target_minus_ee = during[3 + d] + during[d];
+            assert!((during[7 + d] - target_minus_ee).abs() < 1e-4, "{during:?}");
+        }
+        let samples: Vec<Sample> = (0..demo.actions.len())
+            .map(|t| Sample {
+                demo: 0,
+                t,
+                tokens: [0; ACTION_DIM],
+                points: Vec::new(),
+                state: state_target(&demo, t),
+            })
+            .collect();
+        let scale = state_scale(&samples);
+        let n = samples.len() as f32;
+        for d in 0..STATE_DIM {
+            let values: Vec<f32> = samples.iter().map(|s| s.state.unwrap()[d] / scale[d]).collect();
+            let mean = values.iter().sum::<f32>() / n;
+            let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n;
+            assert!((var - 1.0).abs() < 1e-3, "dimension {d}: variance {var}");
+        }
+    }
 
     #[test]
     fn points_land_on_the_patch_that_shows_the_object() {

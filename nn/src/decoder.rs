@@ -281,7 +281,8 @@ impl Decoder {
     }
 
     /// Runs `embeds` (`[batch, seq, hidden]`) after the positions in `cache`, appending their
-    /// keys and values to it. The cache's batch must be `batch` (see [`KvCache::expand`]).
+    /// keys and values to it, with causal attention. The cache's batch must be `batch` (see
+    /// [`KvCache::expand`]).
     pub fn forward(
         &self,
         embeds: &Tensor,
@@ -289,9 +290,24 @@ impl Decoder {
         with_logits: bool,
         mode: Mode,
     ) -> Result<DecoderOutput> {
+        self.forward_prefix_lm(embeds, cache, with_logits, mode, 0)
+    }
+
+    /// [`Self::forward`] with a prefix-LM mask: the first `prefix` absolute positions attend
+    /// to one another in both directions (PaliGemma's and pi0's layout for the image and the
+    /// prompt), every later position causally. Decoding after such a prefix uses
+    /// [`Self::forward`], whose queries all lie after the prefix.
+    pub fn forward_prefix_lm(
+        &self,
+        embeds: &Tensor,
+        cache: &mut KvCache,
+        with_logits: bool,
+        mode: Mode,
+        prefix: usize,
+    ) -> Result<DecoderOutput> {
         let (b, t, _) = embeds.dims3()?;
         let offset = cache.len();
-        let mask = causal_mask(t, offset, embeds.device())?;
+        let mask = prefix_lm_mask(t, offset, prefix, embeds.device())?;
         let eps = self.cfg.rms_norm_eps as f32;
         let norm = |x: &Tensor, w: &Tensor| match mode {
             Mode::Inference => candle_nn::ops::rms_norm(&x.contiguous()?, w, eps),
@@ -373,13 +389,14 @@ fn repeat_kv(x: &Tensor, n: usize) -> Result<Tensor> {
 }
 
 /// `[t, offset + t]`: 0 where query `i` (absolute position `offset + i`) may attend, minus
-/// infinity after it.
-fn causal_mask(t: usize, offset: usize, dev: &Device) -> Result<Tensor> {
+/// infinity where it may not: at positions after it, unless both lie in the first `prefix`.
+fn prefix_lm_mask(t: usize, offset: usize, prefix: usize, dev: &Device) -> Result<Tensor> {
     let total = offset + t;
     let m: Vec<f32> = (0..t)
         .flat_map(|i| {
             (0..total).map(move |j| {
-                if j > offset + i {
+                let both_in_prefix = offset + i < prefix && j < prefix;
+                if j > offset + i && !both_in_prefix {
                     f32::NEG_INFINITY
                 } else {
                     0.0
@@ -456,6 +473,49 @@ mod tests {
         let logits = Tensor::cat(&[a.logits.unwrap(), b.logits.unwrap()], 1).unwrap();
         assert_eq!(logits.dims(), &[1, 10, 300]);
         assert!(crate::max_abs_diff(&logits, &full.logits.unwrap()) < 1e-4);
+    }
+
+    #[test]
+    fn a_prefix_lm_prefix_sees_its_future_and_the_suffix_stays_causal() {
+        let (d, _, _) = build(false);
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (1, 10, 32), &dev).unwrap();
+        let mut changed = x.narrow(1, 0, 5).unwrap().to_vec3::<f32>().unwrap();
+        changed[0][4][0] += 1.0;
+        let y = Tensor::cat(
+            &[
+                Tensor::new(changed, &dev).unwrap(),
+                x.narrow(1, 5, 5).unwrap(),
+            ],
+            1,
+        )
+        .unwrap();
+        let run = |x: &Tensor| {
+            d.forward_prefix_lm(x, &mut d.new_cache(), false, Mode::Training, 6)
+                .unwrap()
+                .hidden
+        };
+        let (a, b) = (run(&x), run(&y));
+        // Position 0 sees position 4 through the bidirectional prefix.
+        let first = crate::max_abs_diff(&a.narrow(1, 0, 1).unwrap(), &b.narrow(1, 0, 1).unwrap());
+        assert!(first > 1e-4, "prefix position 0 ignores position 4: {first}");
+        // With a prefix of 6, positions 6.. depend on nothing after them: changing the last
+        // position leaves position 8 as it was.
+        let mut tail = x.to_vec3::<f32>().unwrap();
+        tail[0][9][0] += 1.0;
+        let c = run(&Tensor::new(tail, &dev).unwrap());
+        let eighth = crate::max_abs_diff(&a.narrow(1, 8, 1).unwrap(), &c.narrow(1, 8, 1).unwrap());
+        assert!(eighth < 1e-6, "suffix position 8 sees position 9: {eighth}");
+        // A cached prefix continued causally equals the one pass.
+        let mut cache = d.new_cache();
+        d.forward_prefix_lm(&x.narrow(1, 0, 6).unwrap(), &mut cache, false, Mode::Inference, 6)
+            .unwrap();
+        let rest = d
+            .forward(&x.narrow(1, 6, 4).unwrap(), &mut cache, false, Mode::Inference)
+            .unwrap()
+            .hidden;
+        let diff = crate::max_abs_diff(&rest, &a.narrow(1, 6, 4).unwrap());
+        assert!(diff < 1e-4, "cached continuation differs: {diff}");
     }
 
     #[test]

@@ -2,12 +2,21 @@
 //! VLA on a machine with no downloadable one.
 //!
 //! Like OpenVLA it sees only the RGB image and the instruction: the vision tower's patch
-//! tokens, projected to the decoder's width, then the prompt `In: What action should the robot
-//! take to {instruction}?\nOut:`, then seven action tokens decoded one at a time (256 bins per
-//! dimension, the last 256 ids of the vocabulary, [`crate::action_tokenizer`]). The prompt is
-//! padded at its front with spaces to a fixed length so that every instruction puts the action tokens at
-//! the same positions, in training and in inference alike. Decoding is restricted to the
-//! action tokens, which is what a VLA's action head amounts to.
+//! tokens, projected to the decoder's width, one keypoint token, then the prompt `In: What
+//! action should the robot take to {instruction}?\nOut:`, then seven action tokens decoded one
+//! at a time (256 bins per dimension, the last 256 ids of the vocabulary,
+//! [`crate::action_tokenizer`]). The prompt is padded at its front with spaces to a fixed
+//! length so that every instruction puts the action tokens at the same positions, in training
+//! and in inference alike. Decoding is restricted to the action tokens, which is what a VLA's
+//! action head amounts to.
+//!
+//! Two departures from OpenVLA make a policy this small learnable from a few thousand
+//! demonstration frames on a CPU; both still read only the image and the instruction:
+//! - The image, keypoint and prompt tokens form a prefix that attends in both directions, as
+//!   PaliGemma's does (the base of pi0 and pi0-FAST), so the patches can see the instruction.
+//! - A spatial-softmax keypoint layer ([`Keypoints`]) summarises where things are in one token.
+//!   Without it the decoder had to learn to search 64 patches for the source object and,
+//!   trained by behaviour cloning alone, moved sideways no better than chance.
 //!
 //! Sampling encodes the image and the prompt once and forks the KV cache for the `k`
 //! samples, so `k` samples cost one prefix and seven batched decoding steps.
@@ -22,13 +31,15 @@ use verispace_common::Action;
 use crate::action_tokenizer::{ActionStats, ActionTokenizer, BINS};
 use crate::decoder::{Decoder, DecoderConfig, KvCache, Mode};
 use crate::text::TextTokenizer;
-use crate::vision::{Projector, VisionConfig, VisionEncoder};
+use crate::vision::{Keypoints, Projector, VisionConfig, VisionEncoder};
 
 /// The policy's shape and its action statistics (stored in the checkpoint's `config.json`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PolicyConfig {
     pub vision: VisionConfig,
     pub decoder: DecoderConfig,
+    /// Channels of the keypoint layer ([`Keypoints`]), which adds one decoder token.
+    pub keypoints: usize,
     /// Prompt tokens after padding; longer prompts are refused.
     pub prompt_tokens: usize,
     pub action_stats: ActionStats,
@@ -47,6 +58,7 @@ impl PolicyConfig {
                 num_attention_heads: 2,
             },
             decoder: DecoderConfig::tiny(vocab_size),
+            keypoints: 16,
             prompt_tokens: 24,
             action_stats,
         }
@@ -87,8 +99,10 @@ pub struct BcOutput {
     pub token_accuracy: f32,
     /// The vision tower's patch features, `[batch, patches, vision hidden]`.
     pub patches: Tensor,
-    /// The decoder's final hidden state at the position that predicts the first action
-    /// token, `[batch, hidden]`: everything the action is decoded from.
+    /// The keypoint layer's scores, `[batch, keypoints, patches]` (see [`Keypoints`]).
+    pub keypoint_logits: Tensor,
+    /// The decoder's final hidden states at the seven positions that predict the action
+    /// tokens, `[batch, 7, hidden]`: everything the action is decoded from.
     pub action_context: Tensor,
 }
 
@@ -122,6 +136,7 @@ pub struct BasePolicy {
     cfg: PolicyConfig,
     vision: VisionEncoder,
     projector: Projector,
+    keypoints: Keypoints,
     decoder: Decoder,
     text: TextTokenizer,
     actions: ActionTokenizer,
@@ -155,6 +170,12 @@ impl BasePolicy {
                 cfg.vision.hidden_size,
                 cfg.decoder.hidden_size,
                 vb.pp("multi_modal_projector"),
+            )?,
+            keypoints: Keypoints::new(
+                &cfg.vision,
+                cfg.keypoints,
+                cfg.decoder.hidden_size,
+                vb.pp("keypoints"),
             )?,
             decoder: Decoder::new(cfg.decoder.clone(), vb.pp("language_model"), None)?,
             cfg,
@@ -205,20 +226,23 @@ impl BasePolicy {
         Ok(PolicyInput { pixels, prompt })
     }
 
-    /// Image tokens then prompt tokens, `[batch, patches + prompt_tokens, hidden]`, and the
-    /// vision tower's patch features they were projected from, `[batch, patches, vision hidden]`.
-    fn prefix(&self, inputs: &[&PolicyInput], mode: Mode) -> Result<(Tensor, Tensor)> {
+    /// Image tokens, the keypoint token, then prompt tokens, `[batch, patches + 1 +
+    /// prompt_tokens, hidden]`, with the vision tower's patch features they came from,
+    /// `[batch, patches, vision hidden]`, and the keypoint scores.
+    fn prefix(&self, inputs: &[&PolicyInput], mode: Mode) -> Result<(Tensor, Tensor, Tensor)> {
         let pixels = Tensor::stack(&inputs.iter().map(|i| &i.pixels).collect::<Vec<_>>(), 0)?;
         let patches = self.vision.forward_mode(&pixels, mode)?;
         let image = self.projector.forward(&patches)?;
+        let keypoints = self.keypoints.forward(&patches)?;
         let ids: Vec<u32> = inputs
             .iter()
             .flat_map(|i| i.prompt.iter().copied())
             .collect();
         let ids = Tensor::from_vec(ids, (inputs.len(), self.cfg.prompt_tokens), &self.device)?;
         Ok((
-            Tensor::cat(&[&image, &self.decoder.embed(&ids)?], 1)?,
+            Tensor::cat(&[&image, &keypoints.token, &self.decoder.embed(&ids)?], 1)?,
             patches,
+            keypoints.logits,
         ))
     }
 
@@ -245,7 +269,7 @@ impl BasePolicy {
         label_sigma_bins: f32,
     ) -> Result<BcOutput> {
         let b = inputs.len();
-        let (prefix, patches) = self.prefix(inputs, Mode::Training)?;
+        let (prefix, patches, keypoint_logits) = self.prefix(inputs, Mode::Training)?;
         let flat: Vec<u32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
         let ids = Tensor::from_vec(flat, (b, ACTION_DIM), &self.device)?;
         // The first six action tokens are inputs; the prefix's last position predicts the first.
@@ -257,9 +281,13 @@ impl BasePolicy {
             1,
         )?;
         let mut cache = self.decoder.new_cache();
-        let out = self
-            .decoder
-            .forward(&embeds, &mut cache, true, Mode::Training)?;
+        let out = self.decoder.forward_prefix_lm(
+            &embeds,
+            &mut cache,
+            true,
+            Mode::Training,
+            prefix.dim(1)?,
+        )?;
         let logits = out.logits.expect("asked for logits");
         let start = prefix.dim(1)? - 1;
         let first = self.actions.first_id();
@@ -282,11 +310,12 @@ impl BasePolicy {
             .to_dtype(DType::F32)?
             .mean_all()?
             .to_scalar()?;
-        let action_context = out.hidden.narrow(1, start, 1)?.squeeze(1)?;
+        let action_context = out.hidden.narrow(1, start, ACTION_DIM)?;
         Ok(BcOutput {
             loss,
             token_accuracy: correct,
             patches,
+            keypoint_logits,
             action_context,
         })
     }
@@ -300,11 +329,15 @@ impl BasePolicy {
         temperature: f32,
         rng: &mut impl Rng,
     ) -> std::result::Result<Vec<Action>, PolicyModelError> {
-        let (prefix, _) = self.prefix(&[input], Mode::Inference)?;
+        let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
         let mut cache = self.decoder.new_cache();
-        let out = self
-            .decoder
-            .forward(&prefix, &mut cache, true, Mode::Inference)?;
+        let out = self.decoder.forward_prefix_lm(
+            &prefix,
+            &mut cache,
+            true,
+            Mode::Inference,
+            prefix.dim(1)?,
+        )?;
         let last = prefix.dim(1)? - 1;
         let mut logits = out
             .logits

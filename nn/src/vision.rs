@@ -297,6 +297,72 @@ impl Module for Projector {
     }
 }
 
+/// A spatial-softmax keypoint layer (Levine et al., "End-to-end training of deep visuomotor
+/// policies", 2016): each of its channels scores every patch, a softmax over the patches makes
+/// that a heat map, and each map gives its expected grid coordinates and its sharpness (how
+/// much of it sits on one patch). All channels' measurements together, through a two-layer
+/// MLP, become one decoder token, the way pi0 feeds the robot's state. A decoder that must act
+/// on where things are then reads each object's coordinates from fixed weights of one token,
+/// instead of learning to search the patches for them.
+pub struct Keypoints {
+    scores: Linear,
+    mlp_1: Linear,
+    mlp_2: Linear,
+    /// `[patches, 2]`: each patch's column and row, scaled to -1..1.
+    coords: Tensor,
+}
+
+/// What [`Keypoints::forward`] returns.
+pub struct KeypointOutput {
+    /// Each channel's score of each patch, `[batch, channels, patches]`, before the softmax.
+    pub logits: Tensor,
+    /// Each channel's expected column and row (-1..1) and sharpness (1 for a map on one
+    /// patch, `1 / patches` for a flat one), `[batch, channels, 3]`.
+    pub measurements: Tensor,
+    /// The decoder token, `[batch, 1, decoder hidden]`.
+    pub token: Tensor,
+}
+
+impl Keypoints {
+    pub fn new(
+        vision: &VisionConfig,
+        channels: usize,
+        decoder: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let grid = vision.grid();
+        let scale = |i: usize| 2.0 * i as f32 / (grid.max(2) - 1) as f32 - 1.0;
+        let coords: Vec<f32> = (0..grid * grid)
+            .flat_map(|p| [scale(p % grid), scale(p / grid)])
+            .collect();
+        Ok(Keypoints {
+            scores: linear(vision.hidden_size, channels, vb.pp("scores"))?,
+            mlp_1: linear(3 * channels, decoder, vb.pp("mlp_1"))?,
+            mlp_2: linear(decoder, decoder, vb.pp("mlp_2"))?,
+            coords: Tensor::from_vec(coords, (grid * grid, 2), vb.device())?,
+        })
+    }
+
+    /// The keypoints of `patches`, `[batch, patches, vision hidden]`. Composite operations
+    /// only (the tensors are small), so it trains in either mode.
+    pub fn forward(&self, patches: &Tensor) -> Result<KeypointOutput> {
+        let logits = self.scores.forward(patches)?.transpose(1, 2)?.contiguous()?;
+        let probs = candle_nn::ops::softmax(&logits, D::Minus1)?;
+        let xy = probs.broadcast_matmul(&self.coords)?;
+        let sharpness = probs.sqr()?.sum_keepdim(D::Minus1)?;
+        let measurements = Tensor::cat(&[&xy, &sharpness], D::Minus1)?;
+        let token = self
+            .mlp_2
+            .forward(&self.mlp_1.forward(&measurements.flatten_from(1)?)?.gelu()?)?
+            .unsqueeze(1)?;
+        Ok(KeypointOutput {
+            logits,
+            measurements,
+            token,
+        })
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -383,6 +449,35 @@ mod tests {
             let norm: f32 = g.sqr().unwrap().sum_all().unwrap().to_scalar().unwrap();
             assert!(norm > 0.0, "{name}: zero gradient");
         }
+    }
+
+    #[test]
+    fn a_keypoint_channel_measures_where_its_map_peaks() {
+        let dev = Device::Cpu;
+        let mut vm = VarMap::new();
+        let kp = Keypoints::new(&cfg(2), 2, 8, VarBuilder::from_varmap(&vm, DTYPE, &dev)).unwrap();
+        // Channel 0 scores feature 0 strongly, channel 1 nothing.
+        let mut scores = vec![0f32; 2 * 16];
+        scores[0] = 10.0;
+        vm.set_one("scores.weight", Tensor::from_vec(scores, (2, 16), &dev).unwrap())
+            .unwrap();
+        vm.set_one("scores.bias", Tensor::zeros(2, DTYPE, &dev).unwrap())
+            .unwrap();
+        // A 4 x 4 grid whose patch 6 (row 1, column 2) alone has feature 0.
+        let mut patches = vec![0f32; 16 * 16];
+        patches[6 * 16] = 5.0;
+        let out = kp
+            .forward(&Tensor::from_vec(patches, (1, 16, 16), &dev).unwrap())
+            .unwrap();
+        assert_eq!(out.logits.dims(), &[1, 2, 16]);
+        assert_eq!(out.token.dims(), &[1, 1, 8]);
+        let m = out.measurements.squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+        let near = |got: &[f32], want: [f32; 3]| {
+            got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3)
+        };
+        assert!(near(&m[0], [1.0 / 3.0, -1.0 / 3.0, 1.0]), "{:?}", m[0]);
+        // A flat map: the grid's centre, spread over all 16 patches.
+        assert!(near(&m[1], [0.0, 0.0, 1.0 / 16.0]), "{:?}", m[1]);
     }
 
     #[test]

@@ -20,6 +20,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         models: root.join("models"),
         temperature: 1.0,
         ks: vec![1, 2],
+        workers: 2,
         json: Some(root.join("eval.json")),
         markdown: Some(root.join("eval.md")),
         plot: Some(root.join("k-scaling.png")),

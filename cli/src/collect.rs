@@ -9,14 +9,22 @@
 //! file records the expert's own action (DART-style noise injection): the demonstrations then
 //! also show how to recover from the small errors a learned policy makes, which behaviour
 //! cloning otherwise never sees.
+//!
+//! With a [`Dagger`] driver (`--dagger-policy`), each step executes, with the given
+//! probability, the learned policy's greedy action instead of the expert's, and the file still
+//! records the expert's action (DAgger, Ross et al. 2011): the data then covers the states the
+//! policy itself drifts into, which is where a behaviour-cloned policy fails. Such episodes are
+//! kept whether or not they succeed, since every label is the expert's; `meta.success` says
+//! which did.
 
 use std::path::PathBuf;
 
 use rand::rngs::StdRng;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use verispace_common::Action;
 use verispace_dataset::{Demo, Writer};
+use verispace_nn::policy::BasePolicy;
 use verispace_sim::render::Frame;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -24,7 +32,7 @@ use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 pub const STEPS_AFTER_SUCCESS: usize = 3;
 
 /// What to collect.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct CollectOptions {
     pub tasks: Vec<Task>,
     /// Successful demonstrations per task.
@@ -36,8 +44,24 @@ pub struct CollectOptions {
     /// (the yaw gets four times as much in radians); 0 executes the expert's actions exactly.
     pub noise: f32,
     pub env: EnvConfig,
+    /// Let a learned policy drive some of the steps (DAgger), if given.
+    pub dagger: Option<Dagger>,
     /// Show a progress bar on stderr.
     pub progress: bool,
+}
+
+/// A learned policy that drives the robot on a share of the steps while the expert labels
+/// them.
+pub struct Dagger {
+    pub policy: BasePolicy,
+    /// Probability that a step executes the policy's greedy action (0..=1).
+    pub share: f32,
+}
+
+impl std::fmt::Debug for Dagger {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Dagger").field("share", &self.share).finish()
+    }
 }
 
 /// What a collection wrote.
@@ -71,13 +95,14 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
             "instruction": task.instruction(),
             "env": options.env,
             "noise": options.noise,
+            "dagger_share": options.dagger.as_ref().map(|d| d.share),
         });
         let mut writer = Writer::create(&path, &env_args)?;
         let mut seed = options.first_seed;
         let mut written = 0;
         while written < options.episodes {
             bar.set_message(format!("{task} seed {seed}"));
-            match demonstrate(*task, seed, options.noise, &options.env) {
+            match demonstrate(*task, seed, options.noise, options.dagger.as_ref(), &options.env)? {
                 Some(demo) => {
                     summary.steps += demo.len();
                     writer.add(&demo)?;
@@ -102,18 +127,19 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
     Ok(summary)
 }
 
-/// Runs the expert on `task` from `seed`, executing its actions with `noise` (see the module
-/// documentation), and calls `visit` at every step with the episode before the step, its
-/// frame and the expert's action. The rollout stops [`STEPS_AFTER_SUCCESS`] steps after the
-/// first success or at the episode limit; returns whether it counts as a demonstration (it
-/// ended in success).
+/// Runs the expert on `task` from `seed`, executing its actions with `noise`, or on a share of
+/// the steps the `dagger` policy's (see the module documentation), and calls `visit` at every
+/// step with the episode before the step, its frame and the expert's action. The rollout
+/// stops [`STEPS_AFTER_SUCCESS`] steps after the first success or at the episode limit;
+/// returns whether it ended in success.
 pub fn run_expert(
     task: Task,
     seed: u64,
     noise: f32,
+    dagger: Option<&Dagger>,
     env: &EnvConfig,
     mut visit: impl FnMut(&Episode, &Frame, &Action),
-) -> bool {
+) -> anyhow::Result<bool> {
     let mut episode = Episode::new(task, Variant::Nominal, seed, env);
     let mut rng = StdRng::seed_from_u64(seed ^ 0xDA27);
     let unit = Normal::new(0.0f32, 1.0).expect("unit normal");
@@ -124,7 +150,13 @@ pub fn run_expert(
         let action = expert::act(episode.world());
         visit(&episode, &frame, &action);
         let mut executed = action;
-        if noise > 0.0 {
+        if let Some(dagger) = dagger.filter(|d| rng.random::<f32>() < d.share) {
+            let input =
+                dagger
+                    .policy
+                    .input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+            executed = dagger.policy.sample(&input, 1, 0.0, &mut rng)?[0];
+        } else if noise > 0.0 {
             for d in 0..3 {
                 executed.0[d] += noise * unit.sample(&mut rng);
             }
@@ -135,23 +167,28 @@ pub fn run_expert(
             first_success = Some(t);
         }
         if first_success.is_some_and(|s| t - s == STEPS_AFTER_SUCCESS) {
-            return true;
+            return Ok(true);
         }
         t += 1;
     }
-    // An episode that ran to its limit counts only if it ends in success.
-    episode.success()
+    Ok(episode.success())
 }
 
-/// One expert demonstration of `task` from `seed`, executed with `noise` (see the module
-/// documentation), or `None` if the expert failed.
-pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option<Demo> {
+/// One expert demonstration of `task` from `seed`, executed with `noise` or partly by the
+/// `dagger` policy (see the module documentation); `None` if an expert-driven episode failed.
+pub fn demonstrate(
+    task: Task,
+    seed: u64,
+    noise: f32,
+    dagger: Option<&Dagger>,
+    env: &EnvConfig,
+) -> anyhow::Result<Option<Demo>> {
     let (mut rgb, mut depth, mut actions) = (vec![], vec![], vec![]);
     let (mut ee_pos, mut ee_quat, mut gripper) = (vec![], vec![], vec![]);
     let (mut poses, mut held) = (vec![], vec![]);
     let mut camera = None;
     let mut names = Vec::new();
-    let success = run_expert(task, seed, noise, env, |episode, frame, action| {
+    let success = run_expert(task, seed, noise, dagger, env, |episode, frame, action| {
         let state = episode.robot_state();
         let privileged = episode.privileged();
         if camera.is_none() {
@@ -166,14 +203,14 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
         gripper.push(state.gripper);
         poses.push(privileged.poses);
         held.push(privileged.held);
-    });
-    if !success {
-        return None;
+    })?;
+    if !success && dagger.is_none() {
+        return Ok(None);
     }
     let camera = camera.expect("an episode has at least one step");
     let k = camera.intrinsics;
     let n = actions.len();
-    Some(Demo {
+    Ok(Some(Demo {
         instruction: task.instruction().to_string(),
         width: camera.width,
         height: camera.height,
@@ -194,7 +231,8 @@ pub fn demonstrate(task: Task, seed: u64, noise: f32, env: &EnvConfig) -> Option
             "seed": seed,
             "variant": "nominal",
             "noise": noise,
-            "success": true,
+            "dagger_share": dagger.map(|d| d.share),
+            "success": success,
         }),
-    })
+    }))
 }

@@ -60,6 +60,13 @@ enum Command {
         /// Noise on the executed translation, metres (the recorded action stays the expert's).
         #[arg(long, default_value_t = 0.005)]
         noise: f32,
+        /// A base policy checkpoint that drives a share of the steps while the expert labels
+        /// them (DAgger); episodes are then kept whether or not they succeed.
+        #[arg(long)]
+        dagger_policy: Option<PathBuf>,
+        /// Probability that a step executes the `--dagger-policy`'s greedy action.
+        #[arg(long, default_value_t = 0.5)]
+        dagger_share: f32,
     },
     /// Train the base policy by behaviour cloning on demonstrations (HDF5), with checkpoints
     /// and resume.
@@ -308,7 +315,20 @@ async fn main() -> anyhow::Result<()> {
             first_seed,
             out,
             noise,
+            dagger_policy,
+            dagger_share,
         } => {
+            anyhow::ensure!(
+                (0.0..=1.0).contains(&dagger_share),
+                "--dagger-share must be within 0..=1, got {dagger_share}"
+            );
+            let dagger = match dagger_policy {
+                Some(path) => Some(verispace_cli::collect::Dagger {
+                    policy: verispace_nn::policy::load_checkpoint(&path, &candle_core::Device::Cpu)?,
+                    share: dagger_share,
+                }),
+                None => None,
+            };
             let options = verispace_cli::collect::CollectOptions {
                 tasks,
                 episodes,
@@ -316,6 +336,7 @@ async fn main() -> anyhow::Result<()> {
                 out_dir: out,
                 noise,
                 env: verispace_sim::EnvConfig::default(),
+                dagger,
                 progress: true,
             };
             let summary =

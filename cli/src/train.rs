@@ -295,7 +295,7 @@ pub fn build_examples(
         let mut episode_tied = 0;
         let mut t = 0usize;
         let mut failure: Option<anyhow::Error> = None;
-        let counted = run_expert(task, seed, options.noise, &env, |episode, frame, expert| {
+        let counted = run_expert(task, seed, options.noise, None, &env, |episode, frame, expert| {
             let at = t;
             t += 1;
             if failure.is_some() || at % options.stride.max(1) != 0 {
@@ -335,7 +335,7 @@ pub fn build_examples(
                 Ok(None) => episode_tied += 1,
                 Err(e) => failure = Some(e),
             }
-        });
+        })?;
         if let Some(e) = failure {
             return Err(e.context(format!("{task} seed {seed}")));
         }

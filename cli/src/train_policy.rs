@@ -125,7 +125,7 @@ struct Sample {
     t: usize,
     tokens: [u32; ACTION_DIM],
     /// `(head, patch)`: the patch each visible object's (and the gripper's) centre projects into.
-    points: Vec<(usize, usize)>,
+    points: Vec<Point>,
     /// The privileged state the expert acts on ([`state_target`]), if the file has it.
     state: Option<[f32; STATE_DIM]>,
 }
@@ -219,36 +219,80 @@ fn pointing_heads(demos: &[Demo]) -> Vec<String> {
     names
 }
 
-/// Where step `t`'s objects and gripper appear on the policy's patch grid, as `(head, patch)`
-/// pairs; points outside the image, and demonstrations without privileged state or
-/// calibration, give none.
-fn points(demo: &Demo, t: usize, heads: &[String], cfg: &PolicyConfig) -> Vec<(usize, usize)> {
+/// Where an object's (or the gripper's) centre appears on the policy's patch grid.
+struct Point {
+    /// The pointing head, which is also the keypoint channel.
+    head: usize,
+    /// The patch the centre falls in.
+    patch: usize,
+    /// The pointing label: the centre's bilinear weights on the (up to four) patches whose
+    /// centres surround it. A softmax trained on these has its expected coordinates at the
+    /// point itself rather than at a patch centre, so the keypoint keeps sub-patch precision
+    /// (a patch spans several centimetres of table; a grasp needs 1.5 cm).
+    weights: Vec<(usize, f32)>,
+}
+
+/// Where step `t`'s objects and gripper appear on the policy's patch grid; points outside the
+/// image, and demonstrations without privileged state or calibration, give none.
+fn points(demo: &Demo, t: usize, heads: &[String], cfg: &PolicyConfig) -> Vec<Point> {
     let (Some(intrinsics), Some(extrinsics)) = (&demo.intrinsics, &demo.extrinsics) else {
         return Vec::new();
     };
     let camera =
         PinholeCamera::from_calibration(demo.width, demo.height, intrinsics[t], &extrinsics[t]);
     let grid = cfg.vision.grid();
-    let patch = |p: [f32; 3]| {
+    let point = |head: usize, p: [f32; 3]| {
         let (u, v, _) = camera.project(&Point3::from(p))?;
-        let col = (u / demo.width as f32 * grid as f32).floor();
-        let row = (v / demo.height as f32 * grid as f32).floor();
-        let inside = (0.0..grid as f32).contains(&col) && (0.0..grid as f32).contains(&row);
-        inside.then_some(row as usize * grid + col as usize)
+        // In patch units: patch (r, c) covers [c, c + 1) x [r, r + 1).
+        let x = u / demo.width as f32 * grid as f32;
+        let y = v / demo.height as f32 * grid as f32;
+        let inside = (0.0..grid as f32).contains(&x) && (0.0..grid as f32).contains(&y);
+        if !inside {
+            return None;
+        }
+        let patch = y.floor() as usize * grid + x.floor() as usize;
+        // Relative to the patch centres, clamped at the border.
+        let last = (grid - 1) as f32;
+        let (cx, cy) = ((x - 0.5).clamp(0.0, last), (y - 0.5).clamp(0.0, last));
+        let (c0, r0) = (cx.floor() as usize, cy.floor() as usize);
+        let (fx, fy) = (cx - c0 as f32, cy - r0 as f32);
+        let (c1, r1) = ((c0 + 1).min(grid - 1), (r0 + 1).min(grid - 1));
+        let mut weights: Vec<(usize, f32)> = Vec::with_capacity(4);
+        for (r, c, w) in [
+            (r0, c0, (1.0 - fx) * (1.0 - fy)),
+            (r0, c1, fx * (1.0 - fy)),
+            (r1, c0, (1.0 - fx) * fy),
+            (r1, c1, fx * fy),
+        ] {
+            let p = r * grid + c;
+            match weights.iter_mut().find(|(q, _)| *q == p) {
+                Some((_, sum)) => *sum += w,
+                None if w > 0.0 => weights.push((p, w)),
+                None => {}
+            }
+        }
+        Some(Point {
+            head,
+            patch,
+            weights,
+        })
     };
     let head = |name: &str| heads.iter().position(|h| h == name);
     let mut out = Vec::new();
     if let Some(poses) = &demo.object_poses {
         for (name, pose) in demo.object_names.iter().zip(&poses[t]) {
-            if let (Some(h), Some(p)) = (head(name), patch([pose[0], pose[1], pose[2]])) {
-                out.push((h, p));
+            if let Some(p) = head(name).and_then(|h| point(h, [pose[0], pose[1], pose[2]])) {
+                out.push(p);
             }
         }
     }
-    if let (Some(ee), Some(h)) = (&demo.ee_pos, head(GRIPPER_HEAD)) {
-        if let Some(p) = patch(ee[t]) {
-            out.push((h, p));
-        }
+    if let Some(p) = demo
+        .ee_pos
+        .as_ref()
+        .zip(head(GRIPPER_HEAD))
+        .and_then(|(ee, h)| point(h, ee[t]))
+    {
+        out.push(p);
     }
     out
 }
@@ -269,8 +313,8 @@ fn patch_position_loss(head: &candle_nn::Linear, patches: &Tensor) -> anyhow::Re
     Ok(predicted.broadcast_sub(&targets)?.sqr()?.mean_all()?)
 }
 
-/// The pointing loss of a batch (mean negative log-likelihood of the right patch over all
-/// points) and the fraction of points whose patch the keypoint channel ranks first.
+/// The pointing loss of a batch (the mean cross-entropy of each point's channel against its
+/// bilinear label) and the fraction of points whose patch the channel ranks first.
 /// `keypoint_logits` is the policy's `[batch, keypoints, patches]`; channel `i` is trained on
 /// pointing head `i`, and channels past the heads stay free.
 fn pointing_loss(keypoint_logits: &Tensor, batch: &[&Sample]) -> anyhow::Result<(Tensor, f32)> {
@@ -281,8 +325,10 @@ fn pointing_loss(keypoint_logits: &Tensor, batch: &[&Sample]) -> anyhow::Result<
     let mut mask = vec![0f32; b * n_heads * n_patches];
     let mut n = 0usize;
     for (i, s) in batch.iter().enumerate() {
-        for &(h, p) in &s.points {
-            mask[(i * n_heads + h) * n_patches + p] = 1.0;
+        for point in &s.points {
+            for &(p, w) in &point.weights {
+                mask[(i * n_heads + point.head) * n_patches + p] += w;
+            }
             n += 1;
         }
     }
@@ -292,7 +338,7 @@ fn pointing_loss(keypoint_logits: &Tensor, batch: &[&Sample]) -> anyhow::Result<
     let hits = batch
         .iter()
         .enumerate()
-        .flat_map(|(i, s)| s.points.iter().map(move |&(h, p)| (i, h, p)))
+        .flat_map(|(i, s)| s.points.iter().map(move |p| (i, p.head, p.patch)))
         .filter(|&(i, h, p)| best[i * n_heads + h] as usize == p)
         .count();
     Ok((loss, hits as f32 / n.max(1) as f32))
@@ -555,7 +601,9 @@ mod tests {
     #[test]
     fn the_goal_offset_follows_the_phase_and_the_scale_standardises() {
         let demo =
-            crate::collect::demonstrate(Task::Carrot, 0, 0.0, &EnvConfig::default()).unwrap();
+            crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
+                .unwrap()
+                .unwrap();
         let held = demo.held.as_ref().unwrap();
         let grasp = held.iter().position(|h| *h == Some(0)).expect("the expert grasps");
         let before = state_target(&demo, 0).unwrap();
@@ -590,7 +638,9 @@ mod tests {
     #[test]
     fn points_land_on_the_patch_that_shows_the_object() {
         let demo =
-            crate::collect::demonstrate(Task::Carrot, 0, 0.0, &EnvConfig::default()).unwrap();
+            crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
+                .unwrap()
+                .unwrap();
         let heads = pointing_heads(std::slice::from_ref(&demo));
         assert_eq!(heads.last().map(String::as_str), Some(GRIPPER_HEAD));
         let cfg = PolicyConfig::tiny(1003, action_stats(demo.actions.iter()));
@@ -598,7 +648,11 @@ mod tests {
         // Every object and the gripper are in view at the start.
         assert_eq!(points.len(), demo.object_names.len() + 1);
         let carrot = heads.iter().position(|h| h == "carrot").unwrap();
-        let &(_, patch) = points.iter().find(|(h, _)| *h == carrot).unwrap();
+        let point = points.iter().find(|p| p.head == carrot).unwrap();
+        let total: f32 = point.weights.iter().map(|(_, w)| w).sum();
+        assert!((total - 1.0).abs() < 1e-5, "{:?}", point.weights);
+        assert!(point.weights.iter().any(|(p, _)| *p == point.patch));
+        let patch = point.patch;
         // The carrot is orange: some pixel of its patch must be.
         let grid = cfg.vision.grid();
         let (w, h) = (demo.width, demo.height);

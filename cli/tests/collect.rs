@@ -1,7 +1,7 @@
 //! `verispace collect` writes demonstrations that the dataset reader loads back, step for step
 //! what the expert did.
 
-use verispace_cli::collect::{collect, CollectOptions, STEPS_AFTER_SUCCESS};
+use verispace_cli::collect::{collect, demonstrate, CollectOptions, Dagger, STEPS_AFTER_SUCCESS};
 use verispace_dataset::Reader;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -15,6 +15,7 @@ fn collected_demonstrations_replay_the_expert() {
         out_dir: dir.clone(),
         noise: 0.0,
         env: EnvConfig::default(),
+        dagger: None,
         progress: false,
     };
     let summary = collect(&options).unwrap();
@@ -59,4 +60,32 @@ fn collected_demonstrations_replay_the_expert() {
         );
     }
     std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
+    let text = verispace_nn::text::TextTokenizer::from_file(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny/tokenizer.json"),
+        true,
+    )
+    .unwrap();
+    let expert_only = demonstrate(Task::Carrot, 3, 0.0, None, &EnvConfig::default())
+        .unwrap()
+        .expect("the expert succeeds");
+    let stats = verispace_cli::train_policy::action_stats(expert_only.actions.iter());
+    let cfg = verispace_nn::policy::PolicyConfig::tiny(text.vocab_size(), stats);
+    let (policy, _weights) =
+        verispace_nn::policy::init(cfg, text, &candle_core::Device::Cpu).unwrap();
+    // An untrained policy drives every step, so the episode fails, and is kept all the same.
+    let dagger = Dagger { policy, share: 1.0 };
+    let demo = demonstrate(Task::Carrot, 3, 0.0, Some(&dagger), &EnvConfig::default())
+        .unwrap()
+        .expect("DAgger episodes are kept");
+    assert_eq!(demo.meta["success"], false);
+    assert_eq!(demo.meta["dagger_share"], 1.0);
+    assert_eq!(demo.len(), 60, "a failed episode runs to the limit");
+    // The first state is the layout's, so its label is the expert's first action; later
+    // states are the policy's, and the labels are what the expert would do there.
+    assert_eq!(demo.actions[0], expert_only.actions[0]);
+    assert!(demo.frame_rgb(5) != expert_only.frame_rgb(5), "the policy drove");
 }

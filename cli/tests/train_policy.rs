@@ -16,6 +16,7 @@ fn training_writes_checkpoints_and_resumes() {
         out_dir: data.clone(),
         noise: 0.0,
         env: EnvConfig::default(),
+        dagger: None,
         progress: false,
     })
     .unwrap();

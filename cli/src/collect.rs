@@ -60,7 +60,9 @@ pub struct Dagger {
 
 impl std::fmt::Debug for Dagger {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Dagger").field("share", &self.share).finish()
+        f.debug_struct("Dagger")
+            .field("share", &self.share)
+            .finish()
     }
 }
 
@@ -102,7 +104,13 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
         let mut written = 0;
         while written < options.episodes {
             bar.set_message(format!("{task} seed {seed}"));
-            match demonstrate(*task, seed, options.noise, options.dagger.as_ref(), &options.env)? {
+            match demonstrate(
+                *task,
+                seed,
+                options.noise,
+                options.dagger.as_ref(),
+                &options.env,
+            )? {
                 Some(demo) => {
                     summary.steps += demo.len();
                     writer.add(&demo)?;

@@ -324,7 +324,10 @@ async fn main() -> anyhow::Result<()> {
             );
             let dagger = match dagger_policy {
                 Some(path) => Some(verispace_cli::collect::Dagger {
-                    policy: verispace_nn::policy::load_checkpoint(&path, &candle_core::Device::Cpu)?,
+                    policy: verispace_nn::policy::load_checkpoint(
+                        &path,
+                        &candle_core::Device::Cpu,
+                    )?,
                     share: dagger_share,
                 }),
                 None => None,

@@ -295,47 +295,54 @@ pub fn build_examples(
         let mut episode_tied = 0;
         let mut t = 0usize;
         let mut failure: Option<anyhow::Error> = None;
-        let counted = run_expert(task, seed, options.noise, None, &env, |episode, frame, expert| {
-            let at = t;
-            t += 1;
-            if failure.is_some() || at % options.stride.max(1) != 0 {
-                return;
-            }
-            let built = (|| -> anyhow::Result<Option<Example>> {
-                let camera = episode.camera();
-                let input =
-                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                let candidates =
-                    policy.sample(&input, options.candidates, options.temperature, rng)?;
-                let errors: Vec<f32> = candidates
-                    .iter()
-                    .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
-                    .collect();
-                let pairs = preference_pairs(&errors, options.margin);
-                if pairs.is_empty() {
-                    return Ok(None);
+        let counted = run_expert(
+            task,
+            seed,
+            options.noise,
+            None,
+            &env,
+            |episode, frame, expert| {
+                let at = t;
+                t += 1;
+                if failure.is_some() || at % options.stride.max(1) != 0 {
+                    return;
                 }
-                let notes: Vec<annotate::Annotation> = candidates
-                    .iter()
-                    .map(|c| {
-                        annotate::annotate(task, episode.world(), camera, Some(&frame.depth), c)
-                    })
-                    .collect();
-                Ok(Some(Example {
-                    observation: episode.observation("train", frame, 0),
-                    candidates,
-                    pairs,
-                    grounding: notes[0].grounding.clone(),
-                    relations: notes[0].relations.clone(),
-                    effects: notes.into_iter().map(|n| n.effect).collect(),
-                }))
-            })();
-            match built {
-                Ok(Some(e)) => episode_examples.push(e),
-                Ok(None) => episode_tied += 1,
-                Err(e) => failure = Some(e),
-            }
-        })?;
+                let built = (|| -> anyhow::Result<Option<Example>> {
+                    let camera = episode.camera();
+                    let input =
+                        policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                    let candidates =
+                        policy.sample(&input, options.candidates, options.temperature, rng)?;
+                    let errors: Vec<f32> = candidates
+                        .iter()
+                        .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
+                        .collect();
+                    let pairs = preference_pairs(&errors, options.margin);
+                    if pairs.is_empty() {
+                        return Ok(None);
+                    }
+                    let notes: Vec<annotate::Annotation> = candidates
+                        .iter()
+                        .map(|c| {
+                            annotate::annotate(task, episode.world(), camera, Some(&frame.depth), c)
+                        })
+                        .collect();
+                    Ok(Some(Example {
+                        observation: episode.observation("train", frame, 0),
+                        candidates,
+                        pairs,
+                        grounding: notes[0].grounding.clone(),
+                        relations: notes[0].relations.clone(),
+                        effects: notes.into_iter().map(|n| n.effect).collect(),
+                    }))
+                })();
+                match built {
+                    Ok(Some(e)) => episode_examples.push(e),
+                    Ok(None) => episode_tied += 1,
+                    Err(e) => failure = Some(e),
+                }
+            },
+        )?;
         if let Some(e) = failure {
             return Err(e.context(format!("{task} seed {seed}")));
         }

@@ -181,10 +181,7 @@ fn state_loss(
     let targets = Tensor::from_vec(targets, (rows.len(), 1, STATE_DIM), device)?;
     let index = Tensor::from_vec(rows.clone(), rows.len(), device)?;
     let predicted = head.forward(&context.contiguous()?.index_select(&index, 0)?)?;
-    let per_dim = predicted
-        .broadcast_sub(&targets)?
-        .sqr()?
-        .mean((0, 1))?;
+    let per_dim = predicted.broadcast_sub(&targets)?.sqr()?.mean((0, 1))?;
     Ok((per_dim.mean_all()?, per_dim.to_vec1()?))
 }
 
@@ -600,12 +597,14 @@ mod tests {
 
     #[test]
     fn the_goal_offset_follows_the_phase_and_the_scale_standardises() {
-        let demo =
-            crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
-                .unwrap()
-                .unwrap();
+        let demo = crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
+            .unwrap()
+            .unwrap();
         let held = demo.held.as_ref().unwrap();
-        let grasp = held.iter().position(|h| *h == Some(0)).expect("the expert grasps");
+        let grasp = held
+            .iter()
+            .position(|h| *h == Some(0))
+            .expect("the expert grasps");
         let before = state_target(&demo, 0).unwrap();
         let during = state_target(&demo, grasp).unwrap();
         // Before the grasp the goal is the source, while it is held the target.
@@ -628,7 +627,10 @@ mod tests {
         let scale = state_scale(&samples);
         let n = samples.len() as f32;
         for d in 0..STATE_DIM {
-            let values: Vec<f32> = samples.iter().map(|s| s.state.unwrap()[d] / scale[d]).collect();
+            let values: Vec<f32> = samples
+                .iter()
+                .map(|s| s.state.unwrap()[d] / scale[d])
+                .collect();
             let mean = values.iter().sum::<f32>() / n;
             let var = values.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / n;
             assert!((var - 1.0).abs() < 1e-3, "dimension {d}: variance {var}");
@@ -637,10 +639,9 @@ mod tests {
 
     #[test]
     fn points_land_on_the_patch_that_shows_the_object() {
-        let demo =
-            crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
-                .unwrap()
-                .unwrap();
+        let demo = crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
+            .unwrap()
+            .unwrap();
         let heads = pointing_heads(std::slice::from_ref(&demo));
         assert_eq!(heads.last().map(String::as_str), Some(GRIPPER_HEAD));
         let cfg = PolicyConfig::tiny(1003, action_stats(demo.actions.iter()));

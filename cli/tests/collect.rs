@@ -87,5 +87,8 @@ fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
     // The first state is the layout's, so its label is the expert's first action; later
     // states are the policy's, and the labels are what the expert would do there.
     assert_eq!(demo.actions[0], expert_only.actions[0]);
-    assert!(demo.frame_rgb(5) != expert_only.frame_rgb(5), "the policy drove");
+    assert!(
+        demo.frame_rgb(5) != expert_only.frame_rgb(5),
+        "the policy drove"
+    );
 }

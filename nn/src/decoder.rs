@@ -498,7 +498,10 @@ mod tests {
         let (a, b) = (run(&x), run(&y));
         // Position 0 sees position 4 through the bidirectional prefix.
         let first = crate::max_abs_diff(&a.narrow(1, 0, 1).unwrap(), &b.narrow(1, 0, 1).unwrap());
-        assert!(first > 1e-4, "prefix position 0 ignores position 4: {first}");
+        assert!(
+            first > 1e-4,
+            "prefix position 0 ignores position 4: {first}"
+        );
         // With a prefix of 6, positions 6.. depend on nothing after them: changing the last
         // position leaves position 8 as it was.
         let mut tail = x.to_vec3::<f32>().unwrap();
@@ -508,10 +511,21 @@ mod tests {
         assert!(eighth < 1e-6, "suffix position 8 sees position 9: {eighth}");
         // A cached prefix continued causally equals the one pass.
         let mut cache = d.new_cache();
-        d.forward_prefix_lm(&x.narrow(1, 0, 6).unwrap(), &mut cache, false, Mode::Inference, 6)
-            .unwrap();
+        d.forward_prefix_lm(
+            &x.narrow(1, 0, 6).unwrap(),
+            &mut cache,
+            false,
+            Mode::Inference,
+            6,
+        )
+        .unwrap();
         let rest = d
-            .forward(&x.narrow(1, 6, 4).unwrap(), &mut cache, false, Mode::Inference)
+            .forward(
+                &x.narrow(1, 6, 4).unwrap(),
+                &mut cache,
+                false,
+                Mode::Inference,
+            )
             .unwrap()
             .hidden;
         let diff = crate::max_abs_diff(&rest, &a.narrow(1, 6, 4).unwrap());

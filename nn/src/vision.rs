@@ -346,7 +346,11 @@ impl Keypoints {
     /// The keypoints of `patches`, `[batch, patches, vision hidden]`. Composite operations
     /// only (the tensors are small), so it trains in either mode.
     pub fn forward(&self, patches: &Tensor) -> Result<KeypointOutput> {
-        let logits = self.scores.forward(patches)?.transpose(1, 2)?.contiguous()?;
+        let logits = self
+            .scores
+            .forward(patches)?
+            .transpose(1, 2)?
+            .contiguous()?;
         let probs = candle_nn::ops::softmax(&logits, D::Minus1)?;
         let xy = probs.broadcast_matmul(&self.coords)?;
         let sharpness = probs.sqr()?.sum_keepdim(D::Minus1)?;
@@ -459,8 +463,11 @@ mod tests {
         // Channel 0 scores feature 0 strongly, channel 1 nothing.
         let mut scores = vec![0f32; 2 * 16];
         scores[0] = 10.0;
-        vm.set_one("scores.weight", Tensor::from_vec(scores, (2, 16), &dev).unwrap())
-            .unwrap();
+        vm.set_one(
+            "scores.weight",
+            Tensor::from_vec(scores, (2, 16), &dev).unwrap(),
+        )
+        .unwrap();
         vm.set_one("scores.bias", Tensor::zeros(2, DTYPE, &dev).unwrap())
             .unwrap();
         // A 4 x 4 grid whose patch 6 (row 1, column 2) alone has feature 0.
@@ -471,10 +478,14 @@ mod tests {
             .unwrap();
         assert_eq!(out.logits.dims(), &[1, 2, 16]);
         assert_eq!(out.token.dims(), &[1, 1, 8]);
-        let m = out.measurements.squeeze(0).unwrap().to_vec2::<f32>().unwrap();
-        let near = |got: &[f32], want: [f32; 3]| {
-            got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3)
-        };
+        let m = out
+            .measurements
+            .squeeze(0)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let near =
+            |got: &[f32], want: [f32; 3]| got.iter().zip(want).all(|(g, w)| (g - w).abs() < 1e-3);
         assert!(near(&m[0], [1.0 / 3.0, -1.0 / 3.0, 1.0]), "{:?}", m[0]);
         // A flat map: the grid's centre, spread over all 16 patches.
         assert!(near(&m[1], [0.0, 0.0, 1.0 / 16.0]), "{:?}", m[1]);

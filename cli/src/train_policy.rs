@@ -12,15 +12,15 @@
 //! behaviour cloning alone teaches it to localise objects very slowly (the actions' gradient
 //! reaches the patches only through the decoder's attention). So training adds a pointing
 //! loss, the stand-in for that pretraining: channel `i` of the policy's keypoint layer is
-//! trained, by a softmax over the patches, on the patch that the privileged pose of object
-//! name `i` (or of the gripper) projects into, and a linear read-out of each patch's own grid
-//! position keeps "where" in the patch features too. A second auxiliary loss teaches the
-//! decoder to read that geometry: from the hidden state at each of the seven action positions,
-//! a linear head regresses the privileged quantities the expert acts on, standardised per
-//! dimension (source minus gripper, target minus source, whether the source is held, and the
-//! current phase's goal minus gripper). The read-out and state heads are training-only: they
-//! are not part of the checkpoint, and a resumed run starts them afresh. The policy still sees
-//! only RGB and the instruction.
+//! trained, by a softmax over the patches, on where the privileged pose of object name `i` (or
+//! of the gripper) projects (spread bilinearly over the nearest patch centres), and a linear
+//! read-out of each patch's own grid position keeps "where" in the patch features too. A second
+//! auxiliary loss teaches the decoder to read that geometry: from the hidden state at each of
+//! the seven action positions, a linear head regresses the privileged quantities the expert
+//! acts on, standardised per dimension (source minus gripper, target minus source, whether the
+//! source is held, and the current phase's goal minus gripper). The read-out and state heads
+//! are training-only: they are not part of the checkpoint, and a resumed run starts them
+//! afresh. The policy still sees only RGB and the instruction.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -124,7 +124,7 @@ struct Sample {
     demo: usize,
     t: usize,
     tokens: [u32; ACTION_DIM],
-    /// `(head, patch)`: the patch each visible object's (and the gripper's) centre projects into.
+    /// Where each visible object's (and the gripper's) centre lies on the patch grid.
     points: Vec<Point>,
     /// The privileged state the expert acts on ([`state_target`]), if the file has it.
     state: Option<[f32; STATE_DIM]>,
@@ -157,7 +157,7 @@ fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
 /// hidden]`), over the batch's samples that have a state target. The targets are standardised
 /// per dimension with `scale` (their standard deviations over the training samples), so that
 /// the small offsets the approach depends on (source minus gripper, a few centimetres) weigh as
-/// much as the large ones (target minus source).
+/// much as the large ones (target minus source). Also returns the error of each dimension.
 fn state_loss(
     head: &candle_nn::Linear,
     context: &Tensor,

@@ -10,13 +10,14 @@
 //! and in inference alike. Decoding is restricted to the action tokens, which is what a VLA's
 //! action head amounts to.
 //!
-//! Two departures from OpenVLA make a policy this small learnable from a few thousand
-//! demonstration frames on a CPU; both still read only the image and the instruction:
+//! Two departures from OpenVLA are there to make a policy this small learnable from a few
+//! thousand demonstration frames on a CPU; both still read only the image and the instruction:
 //! - The image, keypoint and prompt tokens form a prefix that attends in both directions, as
 //!   PaliGemma's does (the base of pi0 and pi0-FAST), so the patches can see the instruction.
-//! - A spatial-softmax keypoint layer ([`Keypoints`]) summarises where things are in one token.
-//!   Without it the decoder had to learn to search 64 patches for the source object and,
-//!   trained by behaviour cloning alone, moved sideways no better than chance.
+//! - A spatial-softmax keypoint layer ([`Keypoints`]) summarises where things are in one token,
+//!   from which the decoder reads each object's image coordinates with fixed weights instead of
+//!   having to learn to search the 64 patches for it (with patch tokens alone, behaviour
+//!   cloning had not learnt which way to move sideways).
 //!
 //! Sampling encodes the image and the prompt once and forks the KV cache for the `k`
 //! samples, so `k` samples cost one prefix and seven batched decoding steps.

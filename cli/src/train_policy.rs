@@ -368,7 +368,10 @@ fn load(options: &TrainPolicyOptions) -> anyhow::Result<(Vec<Demo>, Vec<bool>)> 
             options.val_demos
         );
         for (i, name) in names.iter().enumerate() {
-            demos.push(reader.read(name)?);
+            let mut demo = reader.read(name)?;
+            // The policy sees only RGB; without depth, training holds less than half as much.
+            demo.depth = None;
+            demos.push(demo);
             held_out.push(i >= names.len() - options.val_demos);
         }
     }

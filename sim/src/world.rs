@@ -111,9 +111,14 @@ const LAYOUT_MAX: [f32; 2] = [0.56, 0.2];
 
 impl Layout {
     /// A random layout for `task`: source, target and one to three distractors, none
-    /// overlapping, with random yaws. The same seed gives the same layout.
+    /// overlapping, with random yaws. The same seed gives the same layout. The task is mixed
+    /// into the seed, so that a task's demonstrations from seeds `0..n` do not place its source
+    /// where every other task's demonstrations from the same seeds place theirs: a policy
+    /// trained on all four then sees `4n` source positions, not `n`.
     pub fn sample(task: Task, variant: Variant, seed: u64) -> Layout {
-        let mut rng = StdRng::seed_from_u64(seed);
+        let task_stream = (Task::ALL.iter().position(|&t| t == task).unwrap_or(0) as u64 + 1)
+            .wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let mut rng = StdRng::seed_from_u64(seed ^ task_stream);
         let pool = if variant == Variant::UnseenObjects {
             objects::unseen_distractors()
         } else {

@@ -29,19 +29,19 @@ fn the_documented_example_is_what_the_annotator_writes() {
     );
     assert_eq!(
         n.grounding,
-        "The carrot is visible in the centre of the image, at x 43 cm, y 9 cm, 0 cm above the \
-         table. The plate is visible in the centre of the image, at x 32 cm, y -9 cm."
+        "The carrot is visible in the lower left of the image, at x 55 cm, y -19 cm, 0 cm above \
+         the table. The plate is visible in the centre of the image, at x 43 cm, y -9 cm."
     );
     assert_eq!(
         n.relations,
-        "Now the carrot is 11 cm in front of and 18 cm left of the plate, 1 cm higher. The \
-         gripper is open, 19 cm above and 16 cm from the carrot. Goal: the carrot rests on the \
+        "Now the carrot is 11 cm in front of and 10 cm right of the plate, 1 cm higher. The \
+         gripper is open, 19 cm above and 31 cm from the carrot. Goal: the carrot rests on the \
          plate."
     );
     assert_eq!(
         n.effect,
-        "The action moves the gripper 3 cm forward, 3 cm left and 3 cm down, turns it 1 degree \
-         to the right, keeps it open, and brings it from 24 cm to 20 cm from the carrot. \
+        "The action moves the gripper 3 cm forward, 3 cm right and 3 cm down, turns it 14 \
+         degrees to the left, keeps it open, and brings it from 36 cm to 31 cm from the carrot. \
          Collision risk is low."
     );
 }

@@ -17,7 +17,7 @@ use serde::Serialize;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
 use crate::launch::{self, free_http_addr, Router, Spawned};
-use verispace_common::protocol::{self, ActionMsg};
+use verispace_common::protocol::{self, ActionMsg, DecisionRecord};
 use verispace_common::{keys, Observation};
 
 /// Fixed costs of the instruments, in ms.
@@ -50,6 +50,13 @@ pub struct Row {
     pub p99_overhead_ms: f64,
     pub parallel_efficiency: f64,
     pub floor_p50_ms: f64,
+    /// Median time from the coordinator's request for candidates to their arrival.
+    pub coordinator_sample_p50_ms: f64,
+    /// Median time the coordinator spent getting every candidate scored.
+    pub coordinator_verify_p50_ms: f64,
+    /// Median time from the observation's arrival at the coordinator to the action's
+    /// publication.
+    pub coordinator_total_p50_ms: f64,
 }
 
 /// Observation the robot publishes: 224x224 RGB with f32 depth, about 350 KB encoded.
@@ -180,6 +187,10 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
         .declare_subscriber(keys::action("bench-arm"))
         .await
         .map_err(anyhow::Error::msg)?;
+    let decisions = session
+        .declare_subscriber(keys::decision("bench-arm"))
+        .await
+        .map_err(anyhow::Error::msg)?;
     let publisher = session
         .declare_publisher(keys::observation("bench-arm"))
         .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -214,6 +225,7 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
     }
 
     let mut latencies = Vec::new();
+    let (mut sample_ms, mut verify_ms, mut total_ms) = (Vec::new(), Vec::new(), Vec::new());
     let mut step = 0u64;
     let mut timeouts = 0;
     while latencies.len() < steps {
@@ -244,12 +256,18 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
             );
             if step as usize > WARMUP {
                 latencies.push(t.elapsed().as_secs_f64() * 1e3);
+                // The decision record follows the action; it is read after the clock stops.
+                let record = next_decision(&decisions, step).await?;
+                sample_ms.push(record.timings.sample_ms as f64);
+                verify_ms.push(record.timings.verify_ms as f64);
+                total_ms.push(record.timings.total_ms as f64);
             }
             break;
         }
     }
-    latencies.sort_by(|a, b| a.total_cmp(b));
-    floor.sort_by(|a, b| a.total_cmp(b));
+    for v in [&mut latencies, &mut floor, &mut sample_ms, &mut verify_ms, &mut total_ms] {
+        v.sort_by(|a, b| a.total_cmp(b));
+    }
     let p50 = percentile(&latencies, 0.5);
     let p99 = percentile(&latencies, 0.99);
     let per_replica = (k as usize).div_ceil(replicas) as f64;
@@ -267,5 +285,27 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
         p99_overhead_ms: round(p99 - ideal),
         parallel_efficiency: round(efficiency),
         floor_p50_ms: round(percentile(&floor, 0.5)),
+        coordinator_sample_p50_ms: round(percentile(&sample_ms, 0.5)),
+        coordinator_verify_p50_ms: round(percentile(&verify_ms, 0.5)),
+        coordinator_total_p50_ms: round(percentile(&total_ms, 0.5)),
     })
+}
+
+/// The decision record of `step`, skipping older ones.
+async fn next_decision(
+    decisions: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    step: u64,
+) -> anyhow::Result<DecisionRecord> {
+    let end = Instant::now() + Duration::from_secs(5);
+    loop {
+        let left = end.saturating_duration_since(Instant::now());
+        let Ok(Ok(sample)) = tokio::time::timeout(left, decisions.recv_async()).await else {
+            anyhow::bail!("no decision record for step {step} within 5 s");
+        };
+        let record: DecisionRecord =
+            protocol::decode(&sample.payload().to_bytes(), &Default::default())?;
+        if record.step == step {
+            return Ok(record);
+        }
+    }
 }

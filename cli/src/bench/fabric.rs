@@ -265,7 +265,13 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
             break;
         }
     }
-    for v in [&mut latencies, &mut floor, &mut sample_ms, &mut verify_ms, &mut total_ms] {
+    for v in [
+        &mut latencies,
+        &mut floor,
+        &mut sample_ms,
+        &mut verify_ms,
+        &mut total_ms,
+    ] {
         v.sort_by(|a, b| a.total_cmp(b));
     }
     let p50 = percentile(&latencies, 0.5);
@@ -293,7 +299,9 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
 
 /// The decision record of `step`, skipping older ones.
 async fn next_decision(
-    decisions: &zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    decisions: &zenoh::pubsub::Subscriber<
+        zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>,
+    >,
     step: u64,
 ) -> anyhow::Result<DecisionRecord> {
     let end = Instant::now() + Duration::from_secs(5);

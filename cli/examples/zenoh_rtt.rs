@@ -9,22 +9,23 @@
 
 use std::time::{Duration, Instant};
 
+use verispace_common::net::ZenohSettings;
 use zenoh::query::{ConsolidationMode, QueryTarget};
 
 const KEY: &str = "verispace/example/echo";
 
-fn config(listen: &str, connect: Option<&str>) -> zenoh::Config {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", r#""peer""#).unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("listen/endpoints", &format!(r#"["{listen}"]"#))
-        .unwrap();
-    if let Some(endpoint) = connect {
-        c.insert_json5("connect/endpoints", &format!(r#"["{endpoint}"]"#))
-            .unwrap();
+/// A loopback peer, opened the way every VeriSpace process opens its session.
+async fn open(listen: &str, connect: Option<&str>) -> zenoh::Session {
+    ZenohSettings {
+        mode: Some("peer".into()),
+        listen: vec![listen.into()],
+        connect: connect.into_iter().map(String::from).collect(),
+        multicast_scouting: Some(false),
+        ..ZenohSettings::default()
     }
-    c
+    .open()
+    .await
+    .unwrap()
 }
 
 #[tokio::main]
@@ -32,7 +33,7 @@ async fn main() {
     let args: Vec<String> = std::env::args().collect();
     if args.get(1).map(String::as_str) == Some("--echo") {
         let endpoint = &args[2];
-        let session = zenoh::open(config(endpoint, None)).await.unwrap();
+        let session = open(endpoint, None).await;
         let queryable = session.declare_queryable(KEY).await.unwrap();
         while let Ok(query) = queryable.recv_async().await {
             let payload = query.payload().map(|p| p.to_bytes().into_owned());
@@ -55,9 +56,7 @@ async fn main() {
         .unwrap();
     // The echo listens before this process connects; zenoh retries the connection meanwhile.
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let session = zenoh::open(config("tcp/127.0.0.1:0", Some(&endpoint)))
-        .await
-        .unwrap();
+    let session = open("tcp/127.0.0.1:0", Some(&endpoint)).await;
     let querier = session
         .declare_querier(KEY)
         .target(QueryTarget::BestMatching)

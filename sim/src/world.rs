@@ -116,8 +116,7 @@ impl Layout {
     /// where every other task's demonstrations from the same seeds place theirs: a policy
     /// trained on all four then sees `4n` source positions, not `n`.
     pub fn sample(task: Task, variant: Variant, seed: u64) -> Layout {
-        let task_stream = (Task::ALL.iter().position(|&t| t == task).unwrap_or(0) as u64 + 1)
-            .wrapping_mul(0x9E37_79B9_7F4A_7C15);
+        let task_stream = (task as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let mut rng = StdRng::seed_from_u64(seed ^ task_stream);
         let pool = if variant == Variant::UnseenObjects {
             objects::unseen_distractors()

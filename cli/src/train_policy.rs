@@ -66,6 +66,11 @@ pub struct TrainPolicyOptions {
     /// Linear warm-up steps.
     #[arg(long, default_value_t = 100)]
     pub warmup: usize,
+    /// Steps at the end of the run over which the learning rate falls linearly to zero (0
+    /// keeps it constant). Annealing is what sharpens the greedy action at the end.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub decay_steps: usize,
     /// AdamW's decoupled weight decay.
     #[arg(long, default_value_t = 0.01)]
     pub weight_decay: f64,
@@ -131,15 +136,19 @@ struct Sample {
 }
 
 /// Values the state head regresses.
-const STATE_DIM: usize = 10;
+const STATE_DIM: usize = 14;
 
 /// Source minus gripper and target minus source (decimetres, base frame), 1 when the source is
-/// held, and the goal of the current phase minus the gripper (the source before the grasp, the
-/// target while it is held): what the expert's action is a function of. The simulator's files
-/// list the source first and the target second; files without privileged state give `None`.
+/// held, the goal of the current phase minus the gripper (the source before the grasp, the
+/// target while it is held), and the source's yaw relative to the gripper's as the sine and
+/// cosine of twice and four times the angle (the angle modulo the half and quarter turns under
+/// which elongated and box-like objects look the same): what the expert's action is a function
+/// of. The simulator's files list the source first and the target second; files without
+/// privileged state give `None`.
 fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
     let poses = demo.object_poses.as_ref()?;
     let ee = demo.ee_pos.as_ref()?[t];
+    let ee_quat = demo.ee_quat.as_ref()?[t];
     let (src, tgt) = (poses[t].first()?, poses[t].get(1)?);
     let held = demo.held.as_ref().and_then(|h| h[t]) == Some(0);
     let mut out = [0.0; STATE_DIM];
@@ -150,7 +159,17 @@ fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
         out[7 + d] = (goal - ee[d]) * 10.0;
     }
     out[6] = held as u8 as f32;
+    let relative_yaw = yaw([src[3], src[4], src[5], src[6]]) - yaw(ee_quat);
+    out[10] = (2.0 * relative_yaw).sin();
+    out[11] = (2.0 * relative_yaw).cos();
+    out[12] = (4.0 * relative_yaw).sin();
+    out[13] = (4.0 * relative_yaw).cos();
     Some(out)
+}
+
+/// The heading of the x axis of the rotation `[qx, qy, qz, qw]`, radians.
+fn yaw([x, y, z, w]: [f32; 4]) -> f32 {
+    (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
 }
 
 /// The state head's mean squared error, from every action position of `context` (`[batch, 7,
@@ -439,6 +458,16 @@ fn evaluate(
     Ok((loss / n.max(1) as f32, acc / n.max(1) as f32))
 }
 
+/// The learning rate of `step`: the warm-up, then constant, then the final linear decay.
+fn scheduled_lr(options: &TrainPolicyOptions, step: usize) -> f64 {
+    let lr = warmup_lr(options.lr, options.warmup, step);
+    let decay_start = options.steps.saturating_sub(options.decay_steps);
+    if options.decay_steps == 0 || step < decay_start {
+        return lr;
+    }
+    lr * (options.steps - step) as f64 / options.decay_steps as f64
+}
+
 /// Trains (or resumes training) and writes the checkpoint to `options.out`.
 pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyReport> {
     let started = Instant::now();
@@ -533,7 +562,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         Ok(())
     };
     for step in first_step..options.steps {
-        opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
+        opt.set_learning_rate(scheduled_lr(options, step));
         let batch: Vec<&Sample> = (0..options.batch)
             .map(|_| &data.train[rng.random_range(0..data.train.len())])
             .collect();
@@ -599,6 +628,24 @@ mod tests {
     use verispace_sim::{EnvConfig, Task};
 
     #[test]
+    fn the_learning_rate_warms_up_holds_and_decays_to_zero() {
+        let mut options: TrainPolicyOptions = serde_json::from_value(serde_json::json!({
+            "data": "d", "out": "o", "tokenizer": "t", "steps": 100, "batch": 1,
+            "lr": 1.0, "warmup": 10, "weight_decay": 0.0, "checkpoint_every": 10,
+            "val_demos": 1, "label_sigma": 0.0, "pointing_weight": 0.0, "state_weight": 0.0,
+            "seed": 0, "resume": false, "decay_steps": 20
+        }))
+        .unwrap();
+        assert!((scheduled_lr(&options, 4) - 0.5).abs() < 1e-12);
+        assert_eq!(scheduled_lr(&options, 50), 1.0);
+        assert_eq!(scheduled_lr(&options, 80), 1.0);
+        assert!((scheduled_lr(&options, 90) - 0.5).abs() < 1e-12);
+        assert!((scheduled_lr(&options, 99) - 0.05).abs() < 1e-12);
+        options.decay_steps = 0;
+        assert_eq!(scheduled_lr(&options, 99), 1.0);
+    }
+
+    #[test]
     fn the_goal_offset_follows_the_phase_and_the_scale_standardises() {
         let demo = crate::collect::demonstrate(Task::Carrot, 0, 0.0, None, &EnvConfig::default())
             .unwrap()
@@ -618,6 +665,9 @@ mod tests {
             let target_minus_ee = during[3 + d] + during[d];
             assert!((during[7 + d] - target_minus_ee).abs() < 1e-4, "{during:?}");
         }
+        // The held carrot is square to the fingers; at the start it is not, in general.
+        assert!(during[10].abs() < 1e-3 && during[11] > 0.999, "{during:?}");
+        assert!(during[12].abs() < 1e-3 && during[13] > 0.999, "{during:?}");
         let samples: Vec<Sample> = (0..demo.actions.len())
             .map(|t| Sample {
                 demo: 0,

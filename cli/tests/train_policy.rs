@@ -29,6 +29,7 @@ fn training_writes_checkpoints_and_resumes() {
         batch: 2,
         lr: 1e-3,
         warmup: 2,
+        decay_steps: 2,
         weight_decay: 0.0,
         checkpoint_every: 2,
         val_demos: 1,

@@ -1,15 +1,19 @@
-//! A pinhole camera and a ray-casting renderer: RGB with Lambert shading, and metric depth.
+//! A pinhole camera and a ray-casting renderer: RGB with Lambert shading and cast shadows, and
+//! metric depth.
 //!
 //! Every pixel casts the ray through its centre, `(u + 0.5, v + 0.5)`, against the world's
 //! parts with parry's exact shape queries, which is what lets the tests check depth against
 //! known surfaces to the millimetre. Each part is first bounded on screen, so a pixel only
-//! tests the few parts whose bounds cover it.
+//! tests the few parts whose bounds cover it. From the surface it hits, a second ray towards
+//! the light decides whether another part shadows it. The shadows matter beyond looks: from a
+//! single camera, the gap between the gripper and its shadow is what shows how high the
+//! gripper is above the table or an object, as it does for a real RGB-only policy.
 
 use nalgebra::{Isometry3, Matrix3, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
-use rapier3d::parry::query::Ray;
+use rapier3d::parry::query::{Ray, RayCast};
 use serde::{Deserialize, Serialize};
 use verispace_common::Intrinsics;
 
@@ -169,6 +173,10 @@ struct Prepared<'a> {
     rotation: Matrix3<f32>,
     /// Screen bounds `[u0, u1) x [v0, v1)` that the part can cover.
     bounds: [usize; 4],
+    /// The part's pose, for shadow rays cast in the base frame.
+    pose: Isometry3<f32>,
+    /// The part's bounding box in the base frame, to skip shadow rays that miss it.
+    world_aabb: rapier3d::parry::bounding_volume::Aabb,
 }
 
 /// Renders `parts` through `camera`.
@@ -192,6 +200,8 @@ pub fn render(camera: &PinholeCamera, parts: &[(Part, Isometry3<f32>)]) -> Frame
                 to_local: rotation.transpose() * cam_rot,
                 rotation,
                 bounds: screen_bounds(camera, part, pose),
+                pose: *pose,
+                world_aabb: part.shape.compute_aabb(pose),
             }
         })
         .collect();
@@ -203,8 +213,8 @@ pub fn render(camera: &PinholeCamera, parts: &[(Part, Isometry3<f32>)]) -> Frame
         for u in 0..w {
             let dir_cam = Vector3::new((u as f32 + 0.5 - k.cx) / k.fx, dy, 1.0);
             let mut best = f32::INFINITY;
-            let mut colour = BACKGROUND;
-            for p in &prepared {
+            let mut lit: Option<(usize, Vector3<f32>, f32)> = None;
+            for (j, p) in prepared.iter().enumerate() {
                 let [u0, u1, v0, v1] = p.bounds;
                 if u < u0 || u >= u1 || v < v0 || v >= v1 {
                     continue;
@@ -215,12 +225,23 @@ pub fn render(camera: &PinholeCamera, parts: &[(Part, Isometry3<f32>)]) -> Frame
                     if hit.time_of_impact < best && hit.time_of_impact > 0.0 {
                         best = hit.time_of_impact;
                         let n = p.rotation * hit.normal;
-                        let lambert = n.dot(&light).max(0.0);
-                        let shade = AMBIENT + (1.0 - AMBIENT) * lambert;
-                        colour = p.part.colour.map(|c| c * shade);
+                        lit = Some((j, n, n.dot(&light).max(0.0)));
                     }
                 }
             }
+            let colour = match lit {
+                None => BACKGROUND,
+                Some((j, n, mut lambert)) => {
+                    if lambert > 0.0 {
+                        let point = cam_origin + cam_rot * (dir_cam * best) + n * SHADOW_BIAS;
+                        if in_shadow(&prepared, j, point, light) {
+                            lambert = 0.0;
+                        }
+                    }
+                    let shade = AMBIENT + (1.0 - AMBIENT) * lambert;
+                    prepared[j].part.colour.map(|c| c * shade)
+                }
+            };
             let i = v * w + u;
             if best.is_finite() {
                 depth[i] = best;
@@ -236,6 +257,20 @@ pub fn render(camera: &PinholeCamera, parts: &[(Part, Isometry3<f32>)]) -> Frame
         rgb,
         depth,
     }
+}
+
+/// How far off a surface, along its normal, its shadow ray starts, so that the surface does not
+/// shadow itself through rounding.
+const SHADOW_BIAS: f32 = 1e-4;
+
+/// Whether a part other than `own` lies between `point` and the light.
+fn in_shadow(prepared: &[Prepared], own: usize, point: Point3<f32>, light: Vector3<f32>) -> bool {
+    let ray = Ray::new(point, light);
+    prepared.iter().enumerate().any(|(j, p)| {
+        j != own
+            && p.world_aabb.intersects_local_ray(&ray, f32::MAX)
+            && p.part.shape.intersects_ray(&p.pose, &ray, f32::MAX)
+    })
 }
 
 /// The pixel rectangle a part's bounding sphere can cover; the whole image when the sphere

@@ -4,10 +4,11 @@
 //! The end effector is position-controlled, as the WidowX's is: each control step moves it to
 //! the commanded pose over `substeps` physics steps, pushing whatever it touches. Grasping is a
 //! rule rather than friction, because a rule is what makes the outcome deterministic and
-//! explainable: when the fingers close, the object between them is held if it is centred
-//! within the position tolerance and, for elongated or box-like objects, aligned within the
-//! yaw tolerance. A held object follows the gripper; an opened gripper releases it and it
-//! falls onto whatever lies below.
+//! explainable: when the fingers close, the object between them is held if it fits between
+//! the open fingers, lies under them within the position tolerance and, for elongated or
+//! box-like objects, is aligned within the yaw tolerance; the closing fingers centre it and
+//! turn it square to them, as a parallel-jaw gripper does. A held object follows the gripper;
+//! an opened gripper releases it and it falls onto whatever lies below.
 
 use std::collections::HashMap;
 
@@ -43,10 +44,12 @@ pub struct WorldConfig {
     pub substeps: usize,
     /// Consequence of collisions of the gripper or the held object.
     pub collision: CollisionPolicy,
-    /// How far, in metres, an object's centre may be from the fingers' centre line for a grasp
-    /// to hold.
+    /// How far, in metres, an object's centre may be from the middle of the fingers along
+    /// their width for a grasp to hold (across the fingers, the object only has to fit
+    /// between them).
     pub grasp_position_tolerance: f32,
-    /// How far, in radians, the gripper's yaw may be from an elongated or box-like object's.
+    /// How far, in radians, the gripper's yaw may be from an elongated or box-like object's
+    /// for the closing fingers to turn it square and hold it.
     pub grasp_yaw_tolerance: f32,
 }
 
@@ -57,7 +60,7 @@ impl Default for WorldConfig {
             substeps: 20,
             collision: CollisionPolicy::Knock,
             grasp_position_tolerance: 0.015,
-            grasp_yaw_tolerance: 0.3,
+            grasp_yaw_tolerance: 0.6,
         }
     }
 }
@@ -575,11 +578,18 @@ impl World {
         }
     }
 
-    /// The object the closing fingers would hold, with its pose in the gripper frame.
+    /// The object the closing fingers would hold, with its pose in the gripper frame once
+    /// they have closed on it.
+    ///
+    /// The rule follows a parallel-jaw gripper: the object must lie between the open fingers
+    /// (its extent across them, at its yaw relative to the fingers, fits in the gap), under the
+    /// fingers along their width (within the position tolerance, plus the length of an
+    /// elongated object's grip section) and at the fingers' height, and an elongated or
+    /// box-like object must be within the yaw tolerance. Closing fingers then push it onto the
+    /// fingers' centre line and turn it square to them, so the held pose is centred across the
+    /// fingers and aligned in yaw.
     fn find_graspable(&self, half_gap_before: f32) -> Option<(usize, Isometry3<f32>)> {
         let tol = self.config.grasp_position_tolerance;
-        let ee_x = self.ee.rotation * Vector3::x();
-        let ee_yaw = ee_x.y.atan2(ee_x.x);
         self.objects
             .iter()
             .enumerate()
@@ -587,31 +597,40 @@ impl World {
                 let pose = *self.bodies[o.body].position();
                 let local = self.ee.inverse() * pose;
                 let c = local.translation.vector;
-                let along = match o.spec.symmetry {
-                    GraspSymmetry::Elongated => o.spec.footprint_radius - o.spec.grip_half_width,
-                    _ => 0.0,
-                };
-                let centred = c.x.abs() <= tol + along
-                    && c.y.abs() <= tol
-                    && c.z.abs() <= 0.02
-                    && o.spec.grip_half_width <= half_gap_before;
-                let obj_x = pose.rotation * Vector3::x();
-                let yaw = obj_x.y.atan2(obj_x.x);
-                let aligned = match o.spec.symmetry {
-                    GraspSymmetry::Round => true,
+                let local_x = local.rotation * Vector3::x();
+                let yaw = local_x.y.atan2(local_x.x);
+                let spec = &o.spec;
+                // The yaw error modulo the object's symmetry, and the object's half extent
+                // across the fingers at that error.
+                let (yaw_err, across) = match spec.symmetry {
+                    GraspSymmetry::Round => (0.0, spec.grip_half_width),
                     GraspSymmetry::Elongated => {
-                        wrap(yaw - ee_yaw, std::f32::consts::PI).abs()
-                            <= self.config.grasp_yaw_tolerance
+                        let e = wrap(yaw, std::f32::consts::PI);
+                        let across = spec.footprint_radius * e.sin().abs()
+                            + spec.grip_half_width * e.cos().abs();
+                        (e, across)
                     }
                     GraspSymmetry::Square => {
-                        wrap(yaw - ee_yaw, std::f32::consts::FRAC_PI_2).abs()
-                            <= self.config.grasp_yaw_tolerance
+                        let e = wrap(yaw, std::f32::consts::FRAC_PI_2);
+                        (e, spec.grip_half_width * (e.sin().abs() + e.cos().abs()))
                     }
                 };
-                (centred && aligned).then(|| (i, local, c.norm()))
+                let along = match spec.symmetry {
+                    GraspSymmetry::Elongated => spec.footprint_radius - spec.grip_half_width,
+                    _ => 0.0,
+                };
+                let between = c.y.abs() + across <= half_gap_before;
+                let under = c.x.abs() <= tol + along && c.z.abs() <= 0.02;
+                let aligned = yaw_err.abs() <= self.config.grasp_yaw_tolerance;
+                (between && under && aligned).then(|| {
+                    let squared = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), -yaw_err)
+                        * local.rotation;
+                    let centred = Isometry3::from_parts(Translation3::new(c.x, 0.0, c.z), squared);
+                    (i, centred, c.norm())
+                })
             })
             .min_by(|a, b| a.2.total_cmp(&b.2))
-            .map(|(i, local, _)| (i, local))
+            .map(|(i, held, _)| (i, held))
     }
 
     /// The tool centre point's pose.

@@ -56,7 +56,7 @@ fn depth_back_projects_onto_the_table_and_a_box_top_within_2_mm() {
                 );
                 on_block += 1;
             } else if (p.x - 0.4).abs() > 0.1 || (p.y - 0.05).abs() > 0.1 {
-                // Well away from the box (and its shadowless sides), pixels see the table.
+                // Well away from the box, pixels see the table.
                 if p.x > -0.09 && p.x < 0.89 && p.y.abs() < 0.59 {
                     assert!(p.z.abs() < 0.002, "table at ({u}, {v}): z = {}", p.z);
                     on_table += 1;
@@ -139,4 +139,46 @@ fn a_camera_rebuilt_from_its_calibration_projects_the_same() {
             "{a:?} vs {b:?}"
         );
     }
+}
+
+#[test]
+fn a_raised_object_casts_a_shadow_that_moves_away_with_its_height() {
+    let camera = PinholeCamera::new(&CameraConfig::default());
+    let table = objects::table();
+    let bare = render::render(&camera, &[(table.clone(), table.pose)]);
+    // The shadowed table pixels (seen unoccluded, but darker than on the bare table) and the
+    // horizontal distance of their centroid from the box.
+    let shadow = |height: f32| {
+        let parts = vec![
+            (table.clone(), table.pose),
+            (
+                box_part([0.02, 0.02, 0.02], [0.9, 0.9, 0.9]),
+                Isometry3::translation(0.4, 0.0, height),
+            ),
+        ];
+        let frame = render::render(&camera, &parts);
+        let (mut n, mut sum) = (0, nalgebra::Vector2::zeros());
+        for i in 0..frame.width * frame.height {
+            let unoccluded = (frame.depth[i] - bare.depth[i]).abs() < 1e-5 && bare.depth[i] > 0.0;
+            if unoccluded && frame.rgb[i * 3] + 10 < bare.rgb[i * 3] {
+                let (u, v) = (i % frame.width, i / frame.width);
+                let p = back_project(&camera, u, v, frame.depth[i]);
+                assert!(p.z.abs() < 0.002, "a shadow off the table at ({u}, {v})");
+                n += 1;
+                sum += p.xy().coords;
+            }
+        }
+        let centroid = sum / n.max(1) as f32;
+        (n, (centroid - nalgebra::Vector2::new(0.4, 0.0)).norm())
+    };
+    let (low_pixels, low_offset) = shadow(0.03);
+    let (high_pixels, high_offset) = shadow(0.15);
+    assert!(
+        low_pixels > 30 && high_pixels > 30,
+        "{low_pixels} / {high_pixels} shadow pixels"
+    );
+    assert!(
+        high_offset > low_offset + 0.03,
+        "the shadow's offset does not grow with height: {low_offset} m at 3 cm, {high_offset} m at 15 cm"
+    );
 }

@@ -109,13 +109,58 @@ fn resting_objects_stay_put_and_a_released_object_falls_onto_its_support() {
 
 #[test]
 fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
-    // Off by 3 cm across the fingers: the fingers close on air.
+    let yaw_of = |world: &World, i: usize| {
+        let x = world.object_pose(i).rotation * Vector3::x();
+        x.y.atan2(x.x)
+    };
+    // Off by 3 cm across the fingers, the carrot still fits between them: the closing fingers
+    // hold it and push it onto their centre line.
     let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
     move_to(&mut world, Vector3::new(0.4, 0.13, 0.011), 0.0, 1.0);
     world.step(&Action::hold(0.0));
-    assert_eq!(world.held(), None, "an off-centre grasp must not hold");
+    assert_eq!(
+        world.held(),
+        Some(0),
+        "a carrot between the fingers is held"
+    );
+    let across = world.object_pose(0).translation.y - world.ee_pose().translation.y;
+    assert!(
+        across.abs() < 1e-3,
+        "the held carrot is centred: {across} m off"
+    );
 
-    // Centred but turned 60 degrees from the carrot's long axis: no grasp either.
+    // Off by 7 cm, it lies outside the fingers: they close on air.
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.4, 0.17, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(
+        world.held(),
+        None,
+        "an object outside the fingers must not hold"
+    );
+
+    // Off by 3 cm along the fingers' width beyond the carrot's grip section: not under them.
+    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.46, 0.1, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(
+        world.held(),
+        None,
+        "an object beside the fingers must not hold"
+    );
+
+    // Turned 25 degrees from the fingers, the closing fingers turn it square and hold it.
+    let mut world = World::new(&carrot_layout(25f32.to_radians()), WorldConfig::default());
+    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    assert_eq!(world.held(), Some(0), "a slightly turned carrot is held");
+    assert!(
+        yaw_of(&world, 0).abs() < 1e-3,
+        "the held carrot is square to the fingers: yaw {}",
+        yaw_of(&world, 0)
+    );
+
+    // Turned 60 degrees, it does not fit between the fingers: no grasp.
     let mut world = World::new(
         &carrot_layout(std::f32::consts::FRAC_PI_3),
         WorldConfig::default(),

@@ -1,0 +1,83 @@
+//! Where the greedy base policy goes wrong: for each episode it prints one line per step with
+//! the gripper's offset from the source (or, once holding it, from the target), the gripper
+//! command, and what is held, and at the end the episode's phase reached.
+//! `cargo run --release -p verispace-cli --example policy_trace -- CHECKPOINT FIRST_SEED EPISODES`.
+
+use rand::SeedableRng;
+use verispace_sim::world::Role;
+use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    let policy = verispace_nn::policy::load_checkpoint(
+        std::path::Path::new(&args[1]),
+        &candle_core::Device::Cpu,
+    )?;
+    let first: u64 = args[2].parse()?;
+    let episodes: u64 = args[3].parse()?;
+    let verbose = std::env::var("TRACE_STEPS").is_ok();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    for task in Task::ALL {
+        let mut grasped_eps = 0;
+        let mut closes_near = 0;
+        let mut closes = 0;
+        let mut best_xy_sum = 0.0;
+        for seed in first..first + episodes {
+            let mut ep = Episode::new(task, Variant::Nominal, seed, &EnvConfig::default());
+            let s = ep.world().find(Role::Source);
+            let t = ep.world().find(Role::Target);
+            let mut grasped = false;
+            let mut best_xy = f32::MAX;
+            while !ep.done() {
+                let frame = ep.render();
+                let input =
+                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                let a = policy.sample(&input, 1, 0.0, &mut rng)?[0];
+                let e = expert::act(ep.world());
+                let w = ep.world();
+                let p = w.ee_pose().translation.vector;
+                let holding = w.held() == Some(s);
+                let goal = w
+                    .object_pose(if holding { t } else { s })
+                    .translation
+                    .vector;
+                let d = p - goal;
+                if !holding {
+                    best_xy = best_xy.min(d.xy().norm());
+                }
+                let open = w.gripper_opening() >= 0.5;
+                if open && a.0[6] < 0.5 && !holding {
+                    closes += 1;
+                    if d.xy().norm() < 0.015 {
+                        closes_near += 1;
+                    }
+                }
+                if verbose {
+                    println!(
+                        "{} {seed} step {:3} {} d=({:+.3},{:+.3},{:+.3}) a=({:+.3},{:+.3},{:+.3} yaw {:+.2} g {:.0}) e=({:+.3},{:+.3},{:+.3} yaw {:+.2} g {:.0})",
+                        task.slug(), ep.step_index(), if holding { "H" } else { "-" },
+                        d.x, d.y, d.z, a.0[0], a.0[1], a.0[2], a.0[5], a.0[6],
+                        e.0[0], e.0[1], e.0[2], e.0[5], e.0[6]
+                    );
+                }
+                grasped |= holding;
+                ep.step(&a);
+            }
+            grasped_eps += grasped as usize;
+            best_xy_sum += best_xy;
+            println!(
+                "{} seed {seed}: grasped {grasped} success {} failure {:?} closest xy {:.3}",
+                task.slug(),
+                ep.success(),
+                ep.world().failure(),
+                best_xy
+            );
+        }
+        println!(
+            "== {}: grasped {grasped_eps}/{episodes}, closes {closes} of which within 1.5 cm {closes_near}, mean closest xy {:.3}",
+            task.slug(),
+            best_xy_sum / episodes as f32
+        );
+    }
+    Ok(())
+}

@@ -137,7 +137,7 @@ enum BenchCommand {
         /// The base policy checkpoint to evaluate greedily.
         #[arg(long, default_value = "models/policy")]
         policy: PathBuf,
-        /// Base policy episodes per task.
+        /// Base policy episodes per task (0 skips the base policy).
         #[arg(long, default_value_t = 25)]
         policy_episodes: usize,
     },
@@ -263,7 +263,9 @@ async fn main() -> anyhow::Result<()> {
             let env = verispace_sim::EnvConfig::default();
             let report = tokio::task::block_in_place(|| -> anyhow::Result<_> {
                 let mut report = bench::sim::run(episodes, &env);
-                if policy.join("config.json").exists() {
+                if policy_episodes == 0 {
+                    // Nothing measured: the report leaves the base policy out.
+                } else if policy.join("config.json").exists() {
                     let model =
                         verispace_nn::policy::load_checkpoint(&policy, &candle_core::Device::Cpu)?;
                     report.base_greedy_success = Some(bench::sim::policy_success(

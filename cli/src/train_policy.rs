@@ -67,7 +67,9 @@ pub struct TrainPolicyOptions {
     #[arg(long, default_value_t = 100)]
     pub warmup: usize,
     /// Steps at the end of the run over which the learning rate falls linearly to zero (0
-    /// keeps it constant). Annealing is what sharpens the greedy action at the end.
+    /// keeps it constant). At a constant rate the weights keep hopping from checkpoint to
+    /// checkpoint (the policy's sign agreements swung by 10-30 points); annealing lets them
+    /// settle.
     #[arg(long, default_value_t = 0)]
     #[serde(default)]
     pub decay_steps: usize,

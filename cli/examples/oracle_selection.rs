@@ -1,10 +1,13 @@
-//! The ceiling that any verifier has with the base policy's samples: each step samples `k`
-//! candidates at temperature `tau` and executes the one nearest the scripted expert's action
-//! (RMSE over translation, yaw and gripper, each divided by its q01..q99 range, the training
-//! labels' distance), then reports the success per task.
+//! The ceiling that any verifier has with the base policy's samples: on the evaluation seeds,
+//! each step samples `k` candidates at temperature `tau` and executes the one nearest the
+//! scripted expert's action by the distance `verispace train` labels its preference pairs with
+//! (`normalised_rmse` over its default `--label-dims`: translation, yaw and gripper), then
+//! reports the success per task.
 //! `cargo run --release -p verispace-cli --example oracle_selection -- CHECKPOINT K TAU EPISODES`.
 
 use rand::SeedableRng;
+use verispace_cli::bench::sim::EVAL_FIRST_SEED;
+use verispace_cli::train::normalised_rmse;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 fn main() -> anyhow::Result<()> {
@@ -17,18 +20,12 @@ fn main() -> anyhow::Result<()> {
     let tau: f32 = args[3].parse()?;
     let episodes: u64 = args[4].parse()?;
     let stats = policy.action_tokenizer().stats().clone();
-    let range = |d: usize| {
-        if stats.mask[d] {
-            stats.q99[d] - stats.q01[d]
-        } else {
-            1.0
-        }
-    };
+    let label_dims = [0, 1, 2, 5, 6];
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let mut total = 0;
     for task in Task::ALL {
         let mut successes = 0;
-        for seed in 1_000_000..1_000_000 + episodes {
+        for seed in EVAL_FIRST_SEED..EVAL_FIRST_SEED + episodes {
             let mut ep = Episode::new(task, Variant::Nominal, seed, &EnvConfig::default());
             while !ep.done() {
                 let frame = ep.render();
@@ -36,12 +33,7 @@ fn main() -> anyhow::Result<()> {
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
                 let candidates = policy.sample(&input, k, tau, &mut rng)?;
                 let e = expert::act(ep.world());
-                let distance = |a: &verispace_common::Action| {
-                    [0, 1, 2, 5, 6]
-                        .iter()
-                        .map(|&d| ((a.0[d] - e.0[d]) / range(d)).powi(2))
-                        .sum::<f32>()
-                };
+                let distance = |a| normalised_rmse(a, &e, &stats, &label_dims);
                 let best = candidates
                     .iter()
                     .min_by(|a, b| distance(a).total_cmp(&distance(b)))

@@ -1,10 +1,16 @@
-//! Where the greedy base policy goes wrong: for each episode it prints one line per step with
-//! the gripper's offset from the source (or, once holding it, from the target), the gripper
-//! command, and what is held, and at the end the episode's phase reached.
+//! Where the greedy base policy goes wrong. For every time it closes its open gripper near the
+//! source (within 5 cm in xy) without holding anything, it prints the source's offset in the
+//! gripper frame (x along the fingers' width, y across them, z up) and the source's yaw
+//! relative to the fingers modulo a half turn: the quantities the grasp rule checks. Each
+//! episode ends with a line saying whether it grasped and succeeded and how close in xy the
+//! gripper came to the source, each task with a summary. `TRACE_STEPS=1` also prints every
+//! step: the gripper's offset from the source (from the target once holding it), the policy's
+//! action and the expert's.
 //! `cargo run --release -p verispace-cli --example policy_trace -- CHECKPOINT FIRST_SEED EPISODES`.
 
+use nalgebra::Vector3;
 use rand::SeedableRng;
-use verispace_sim::world::Role;
+use verispace_sim::world::{wrap, Role};
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 fn main() -> anyhow::Result<()> {
@@ -33,26 +39,33 @@ fn main() -> anyhow::Result<()> {
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
                 let a = policy.sample(&input, 1, 0.0, &mut rng)?[0];
-                let e = expert::act(ep.world());
                 let w = ep.world();
-                let p = w.ee_pose().translation.vector;
+                let ee = w.ee_pose();
                 let holding = w.held() == Some(s);
-                let goal = w
-                    .object_pose(if holding { t } else { s })
-                    .translation
-                    .vector;
-                let d = p - goal;
+                let goal = w.object_pose(if holding { t } else { s });
+                let d = ee.translation.vector - goal.translation.vector;
                 if !holding {
                     best_xy = best_xy.min(d.xy().norm());
                 }
                 let open = w.gripper_opening() >= 0.5;
-                if open && a.0[6] < 0.5 && !holding {
+                if open && a.0[6] < 0.5 && w.held().is_none() {
                     closes += 1;
                     if d.xy().norm() < 0.015 {
                         closes_near += 1;
                     }
+                    if d.xy().norm() < 0.05 {
+                        let local = ee.inverse() * goal;
+                        let c = local.translation.vector;
+                        let x = local.rotation * Vector3::x();
+                        let yaw = wrap(x.y.atan2(x.x), std::f32::consts::PI);
+                        println!(
+                            "{} {seed} step {} closes: source at ({:+.3},{:+.3},{:+.3}) m, yaw {:+.2} rad",
+                            task.slug(), ep.step_index(), c.x, c.y, c.z, yaw
+                        );
+                    }
                 }
                 if verbose {
+                    let e = expert::act(w);
                     println!(
                         "{} {seed} step {:3} {} d=({:+.3},{:+.3},{:+.3}) a=({:+.3},{:+.3},{:+.3} yaw {:+.2} g {:.0}) e=({:+.3},{:+.3},{:+.3} yaw {:+.2} g {:.0})",
                         task.slug(), ep.step_index(), if holding { "H" } else { "-" },

@@ -28,7 +28,7 @@ use std::time::Instant;
 use anyhow::Context;
 use candle_core::{DType, Device, Module, Tensor, D};
 use candle_nn::{Optimizer, VarBuilder, VarMap};
-use nalgebra::Point3;
+use nalgebra::{Point3, Quaternion, UnitQuaternion};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
@@ -169,9 +169,11 @@ fn state_target(demo: &Demo, t: usize) -> Option<[f32; STATE_DIM]> {
     Some(out)
 }
 
-/// The heading of the x axis of the rotation `[qx, qy, qz, qw]`, radians.
+/// The yaw of the rotation `[qx, qy, qz, qw]` (the last of its roll-pitch-yaw angles), radians.
 fn yaw([x, y, z, w]: [f32; 4]) -> f32 {
-    (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z))
+    UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z))
+        .euler_angles()
+        .2
 }
 
 /// The state head's mean squared error, from every action position of `context` (`[batch, 7,

@@ -107,17 +107,20 @@ fn resting_objects_stay_put_and_a_released_object_falls_onto_its_support() {
     assert!(world.source_on_target());
 }
 
+/// A world with the carrot at `carrot_yaw` after the open gripper went to `at` (yaw 0) and
+/// closed there.
+fn close_on_carrot(carrot_yaw: f32, at: Vector3<f32>) -> World {
+    let mut world = World::new(&carrot_layout(carrot_yaw), WorldConfig::default());
+    move_to(&mut world, at, 0.0, 1.0);
+    world.step(&Action::hold(0.0));
+    world
+}
+
 #[test]
 fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
-    let yaw_of = |world: &World, i: usize| {
-        let x = world.object_pose(i).rotation * Vector3::x();
-        x.y.atan2(x.x)
-    };
     // Off by 3 cm across the fingers, the carrot still fits between them: the closing fingers
     // hold it and push it onto their centre line.
-    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
-    move_to(&mut world, Vector3::new(0.4, 0.13, 0.011), 0.0, 1.0);
-    world.step(&Action::hold(0.0));
+    let world = close_on_carrot(0.0, Vector3::new(0.4, 0.13, 0.011));
     assert_eq!(
         world.held(),
         Some(0),
@@ -130,9 +133,7 @@ fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
     );
 
     // Off by 7 cm, it lies outside the fingers: they close on air.
-    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
-    move_to(&mut world, Vector3::new(0.4, 0.17, 0.011), 0.0, 1.0);
-    world.step(&Action::hold(0.0));
+    let world = close_on_carrot(0.0, Vector3::new(0.4, 0.17, 0.011));
     assert_eq!(
         world.held(),
         None,
@@ -140,9 +141,7 @@ fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
     );
 
     // Off by 3 cm along the fingers' width beyond the carrot's grip section: not under them.
-    let mut world = World::new(&carrot_layout(0.0), WorldConfig::default());
-    move_to(&mut world, Vector3::new(0.46, 0.1, 0.011), 0.0, 1.0);
-    world.step(&Action::hold(0.0));
+    let world = close_on_carrot(0.0, Vector3::new(0.46, 0.1, 0.011));
     assert_eq!(
         world.held(),
         None,
@@ -150,23 +149,17 @@ fn a_grasp_needs_the_object_between_the_fingers_and_aligned() {
     );
 
     // Turned 25 degrees from the fingers, the closing fingers turn it square and hold it.
-    let mut world = World::new(&carrot_layout(25f32.to_radians()), WorldConfig::default());
-    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
-    world.step(&Action::hold(0.0));
+    let world = close_on_carrot(25f32.to_radians(), Vector3::new(0.4, 0.1, 0.011));
     assert_eq!(world.held(), Some(0), "a slightly turned carrot is held");
+    let x = world.object_pose(0).rotation * Vector3::x();
+    let yaw = x.y.atan2(x.x);
     assert!(
-        yaw_of(&world, 0).abs() < 1e-3,
-        "the held carrot is square to the fingers: yaw {}",
-        yaw_of(&world, 0)
+        yaw.abs() < 1e-3,
+        "the held carrot is square to the fingers: yaw {yaw}"
     );
 
     // Turned 60 degrees, it does not fit between the fingers: no grasp.
-    let mut world = World::new(
-        &carrot_layout(std::f32::consts::FRAC_PI_3),
-        WorldConfig::default(),
-    );
-    move_to(&mut world, Vector3::new(0.4, 0.1, 0.011), 0.0, 1.0);
-    world.step(&Action::hold(0.0));
+    let world = close_on_carrot(std::f32::consts::FRAC_PI_3, Vector3::new(0.4, 0.1, 0.011));
     assert_eq!(
         world.held(),
         None,

@@ -12,8 +12,10 @@
 //!
 //! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
 //! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the
-//! policy's shape. Trained: LoRA on the decoder, the 3D modules (`scene.*`), the projector and
-//! the reward head; the vision tower and the decoder's own weights stay frozen.
+//! policy's shape. Trained ([`TRAINED`]): LoRA on the decoder, the 3D modules (`scene.*`), the
+//! projector, the reward head and the embedding of the candidates' action values
+//! (`verispace_verifier::model::action`, without which the frozen action-token embeddings
+//! leave the bins unordered); the vision tower and the decoder's own weights stay frozen.
 //!
 //! **Loss.** Bradley-Terry over all the step's pairs plus `lambda` times the reasoning
 //! cross-entropy (see `verispace_verifier::model::prompt::ReasoningTargets`). All `N`
@@ -44,7 +46,7 @@ use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::objective::bradley_terry;
 use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
 use verispace_verifier::model::scene::Aggregation;
-use verispace_verifier::model::verispace::{ModelConfig, VeriSpace};
+use verispace_verifier::model::verispace::{ModelConfig, VeriSpace, TRAINED};
 
 use crate::collect::run_expert;
 use crate::progress::{bar, warmup_lr, RunningMeans};
@@ -375,15 +377,6 @@ pub fn model_config(policy: &BasePolicy, variant: ModelVariant) -> ModelConfig {
 
 /// Prefixes of the weights the verifier takes from the base policy.
 const FROM_POLICY: [&str; 3] = ["vision_tower.", "multi_modal_projector.", "language_model."];
-/// Prefixes of the weights training updates; the rest (the vision tower and the decoder's own
-/// weights) stay frozen. The projector starts from the policy's.
-const TRAINED: [&str; 4] = [
-    "scene.",
-    "multi_modal_projector.",
-    "adapters.",
-    "reward_head.",
-];
-
 /// Copies the policy checkpoint's vision tower, projector and decoder into `weights`; every
 /// one must be there with the same shape.
 fn init_from_policy(weights: &VarMap, policy_dir: &Path, device: &Device) -> anyhow::Result<()> {

@@ -2,8 +2,8 @@
 //! llava-hf checkpoint: sharded safetensors listed in `model.safetensors.index.json`, with
 //! the names `vision_tower.vision_model.*`, `multi_modal_projector.linear_{1,2}.*` and
 //! `language_model.{model.*, lm_head.*}`. VeriSpace's own weights (`scene.*`,
-//! `reward_head.*` and the LoRA adapters `adapters.*`) come from a separate safetensors file,
-//! as a fine-tune ships them. Weights are read as f32.
+//! `reward_head.*`, `action_values.*` and the LoRA adapters `adapters.*`) come from a separate
+//! safetensors file, as a fine-tune ships them. Weights are read as f32.
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};

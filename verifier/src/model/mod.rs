@@ -1,6 +1,7 @@
 //! The VeriSpace verifier model. It knows nothing of zenoh; the replica serves it through
 //! [`crate::Scorer`].
 //!
+//! - [`action`]: the learned value embedding of the candidates' action tokens.
 //! - [`geometry`]: depth back-projection into the robot base frame, the per-patch 3D points,
 //!   and the point-set operations of geometry-guided aggregation (farthest point sampling,
 //!   ball query, voxel grouping).
@@ -12,6 +13,7 @@
 //! - [`checkpoint`]: strict safetensors + JSON checkpoints.
 //! - [`llava`]: LLaVA-1.5-7B from sharded llava-hf safetensors as the backbone.
 
+pub mod action;
 pub mod checkpoint;
 pub mod geometry;
 pub mod llava;

@@ -10,23 +10,37 @@
 //!
 //! Weight names follow llava-hf: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
 //! `language_model.*`; VeriSpace's own modules live under `scene.*` and `reward_head.*`, and
-//! LoRA adapters under `adapters.language_model.*`.
+//! LoRA adapters under `adapters.language_model.*`; the learned embedding of the candidates'
+//! action values ([`super::action`]) under `action_values.*`.
 
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
+use verispace_common::action::ACTION_DIM;
 use verispace_common::{Action, Observation};
 use verispace_nn::action_tokenizer::{ActionStats, ActionTokenizer};
 use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache, Mode};
 use verispace_nn::lora::LoraConfig;
 use verispace_nn::vision::{Projector, VisionConfig, VisionEncoder};
 
+use super::action::ActionValueEncoder;
 use super::geometry::{back_project, patch_points, DepthRange};
 use super::objective::reasoning_cross_entropy;
 use super::objective::RewardHead;
 use super::prompt::{self, Layout, Reasoning, ReasoningTargets, Segment};
 use super::scene::{Aggregation, SceneConfig, SceneEncoder};
 use super::text::TextTokenizer;
+
+/// Prefixes of the weights that fine-tuning updates: the 3D modules, the projector, the LoRA
+/// adapters, the reward head and the action-value embedding. The vision tower and the
+/// decoder's own weights stay frozen.
+pub const TRAINED: [&str; 5] = [
+    "scene.",
+    "multi_modal_projector.",
+    "adapters.",
+    "reward_head.",
+    "action_values.",
+];
 
 /// Everything that fixes the model's shape and behaviour; stored with every checkpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -47,6 +61,11 @@ pub struct ModelConfig {
     pub layout: Layout,
     /// Most tokens generated per reasoning segment in `generate` mode.
     pub reasoning_budget: usize,
+    /// Octaves of the sine-cosine features of each action token's value that a learned layer
+    /// adds to the token's embedding ([`ActionValueEncoder`]); 0 leaves the embeddings as the
+    /// decoder has them (checkpoints written before the encoder existed).
+    #[serde(default)]
+    pub action_value_frequencies: usize,
 }
 
 impl ModelConfig {
@@ -96,6 +115,7 @@ impl ModelConfig {
             reasoning: Reasoning::Prompted,
             layout: Layout::SharedReasoning,
             reasoning_budget: 48,
+            action_value_frequencies: 6,
         }
     }
 
@@ -145,6 +165,7 @@ impl ModelConfig {
             reasoning: Reasoning::Generate,
             layout: Layout::Paper,
             reasoning_budget: 256,
+            action_value_frequencies: 6,
         }
     }
 
@@ -202,6 +223,7 @@ pub struct VeriSpace {
     projector: Projector,
     decoder: Decoder,
     head: RewardHead,
+    action_values: Option<ActionValueEncoder>,
     text: TextTokenizer,
     actions: ActionTokenizer,
     device: Device,
@@ -247,6 +269,15 @@ impl VeriSpace {
                 cfg.reward_hidden,
                 vb.pp("reward_head"),
             )?,
+            action_values: (cfg.action_value_frequencies > 0)
+                .then(|| {
+                    ActionValueEncoder::new(
+                        cfg.action_value_frequencies,
+                        cfg.decoder.hidden_size,
+                        vb.pp("action_values"),
+                    )
+                })
+                .transpose()?,
             text,
             actions,
             device,
@@ -271,6 +302,24 @@ impl VeriSpace {
     fn embed_text(&self, text: &str, batch: usize) -> Result<Tensor> {
         let ids = self.text.encode(text).map_err(candle_core::Error::msg)?;
         self.embed_ids(&ids, batch)
+    }
+
+    /// The candidates' action tokens embedded, `[k, 7, hidden]`: the decoder's embeddings of
+    /// their ids, plus the learned embedding of their values where the model has one.
+    fn candidate_embeds(&self, candidates: &[Action]) -> Result<Tensor> {
+        let ids: Vec<u32> = candidates
+            .iter()
+            .flat_map(|a| self.actions.encode(a))
+            .collect();
+        let tokens = self.decoder.embed(&Tensor::from_vec(
+            ids,
+            (candidates.len(), ACTION_DIM),
+            &self.device,
+        )?)?;
+        match &self.action_values {
+            Some(enc) => tokens + enc.forward(&self.actions, candidates, &self.device)?,
+            None => Ok(tokens),
+        }
     }
 
     /// Geometry tokens then projected aggregated visual tokens, `[1, n, hidden]`.
@@ -415,13 +464,7 @@ impl VeriSpace {
     pub fn score(&self, prefix: &Prefix, candidates: &[Action]) -> Result<ModelScores> {
         let k = candidates.len();
         let p = prompt::build(&prefix.instruction, self.cfg.reasoning, self.cfg.layout);
-        let ids: Vec<u32> = candidates
-            .iter()
-            .flat_map(|a| self.actions.encode(a))
-            .collect();
-        let actions = self
-            .decoder
-            .embed(&Tensor::from_vec(ids, (k, 7), &self.device)?)?;
+        let actions = self.candidate_embeds(candidates)?;
         let mut cache = prefix.cache.expand(k)?;
         let (reasoning, hidden, _) =
             self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
@@ -491,13 +534,7 @@ impl VeriSpace {
             )?);
         }
         let mut cache = cache.expand(k)?;
-        let ids: Vec<u32> = candidates
-            .iter()
-            .flat_map(|a| self.actions.encode(a))
-            .collect();
-        let actions = self
-            .decoder
-            .embed(&Tensor::from_vec(ids, (k, 7), &self.device)?)?;
+        let actions = self.candidate_embeds(candidates)?;
         let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
         let out = self
             .decoder
@@ -748,16 +785,7 @@ pub(crate) mod tests {
             let data = vm.data().lock().unwrap();
             let mut names: Vec<&String> = data
                 .keys()
-                .filter(|n| {
-                    [
-                        "scene.",
-                        "multi_modal_projector.",
-                        "adapters.",
-                        "reward_head.",
-                    ]
-                    .iter()
-                    .any(|p| n.starts_with(p))
-                })
+                .filter(|n| TRAINED.iter().any(|p| n.starts_with(p)))
                 .collect();
             names.sort();
             assert!(
@@ -765,6 +793,7 @@ pub(crate) mod tests {
                     && names
                         .iter()
                         .any(|n| n.starts_with("scene.aggregation.kernel"))
+                    && names.iter().any(|n| n.starts_with("action_values.fc1"))
             );
             names.iter().map(|n| data[*n].clone()).collect()
         };

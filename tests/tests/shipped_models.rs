@@ -1,0 +1,87 @@
+//! The checkpoints the repository ships: the base policy and every VeriSpace checkpoint load
+//! with the current code, each verifier holds its variant's switches and was trained from the
+//! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
+//! verifiers score the policy's own candidates with finite scores that tell them apart.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::Device;
+use rand::SeedableRng;
+use verispace_nn::policy;
+use verispace_sim::{EnvConfig, Episode, Task, Variant};
+use verispace_verifier::model::checkpoint;
+use verispace_verifier::model::prompt::Reasoning;
+use verispace_verifier::model::scene::Aggregation;
+use verispace_verifier::model::verispace::ModelConfig;
+
+fn models() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
+}
+
+/// Each shipped verifier directory and what its configuration must say.
+fn shipped_verifiers() -> Vec<(&'static str, fn(&ModelConfig) -> bool)> {
+    vec![
+        ("verispace", |c| {
+            c.use_depth
+                && c.scene.d3se
+                && c.scene.aggregation == Aggregation::Gla
+                && c.reasoning != Reasoning::Off
+        }),
+        ("verispace-no-depth", |c| !c.use_depth),
+        ("verispace-no-d3se", |c| c.use_depth && !c.scene.d3se),
+        ("verispace-fps", |c| c.scene.aggregation == Aggregation::Fps),
+        ("verispace-voxel", |c| {
+            c.scene.aggregation == Aggregation::Voxel
+        }),
+        ("verispace-no-sgar", |c| {
+            c.use_depth && c.reasoning == Reasoning::Off
+        }),
+    ]
+}
+
+fn tensor(dir: &Path, name: &str) -> Vec<f32> {
+    let weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
+    weights[name].flatten_all().unwrap().to_vec1().unwrap()
+}
+
+#[test]
+fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
+    let dev = Device::Cpu;
+    let policy_dir = models().join("policy");
+    let base = policy::load_checkpoint(&policy_dir, &dev).unwrap();
+    let task = Task::Carrot;
+    let episode = Episode::new(task, Variant::Nominal, 7, &EnvConfig::default());
+    let frame = episode.render();
+    let input = base
+        .input(&frame.rgb, frame.width, frame.height, task.instruction())
+        .unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let candidates = base.sample(&input, 8, 1.0, &mut rng).unwrap();
+    let obs = episode.observation("arm", &frame, 0);
+    let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
+    let policy_patches = tensor(&policy_dir, patch_embedding);
+    for (name, holds) in shipped_verifiers() {
+        let dir = models().join(name);
+        let config = checkpoint::read_config(&dir).unwrap();
+        assert!(holds(&config.model), "{name}: {:?}", config.model);
+        assert_eq!(
+            tensor(&dir, patch_embedding),
+            policy_patches,
+            "{name} was not trained from the shipped policy"
+        );
+        let model = checkpoint::load(&dir, &dev).unwrap();
+        let scores = model
+            .score(&model.encode_prefix(&obs).unwrap(), &candidates)
+            .unwrap()
+            .scores;
+        assert_eq!(scores.len(), candidates.len());
+        assert!(scores.iter().all(|s| s.is_finite()), "{name}: {scores:?}");
+        let spread = scores.iter().cloned().fold(f32::MIN, f32::max)
+            - scores.iter().cloned().fold(f32::MAX, f32::min);
+        assert!(
+            spread > 0.0,
+            "{name} scores every candidate alike: {scores:?}"
+        );
+    }
+}

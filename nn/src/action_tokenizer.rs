@@ -105,22 +105,28 @@ impl ActionTokenizer {
         })
     }
 
+    /// The normalised value in `[-1, 1]` (the centre of its bin) that the token `id` at
+    /// `position` of an action stands for.
+    pub fn normalised_value(&self, id: u32, position: usize) -> Result<f32, TokenizerError> {
+        let t = id as usize;
+        if t < self.first_id() || t >= self.vocab_size {
+            return Err(TokenizerError::NotAnAction {
+                token: id,
+                position,
+                first: self.first_id(),
+                vocab: self.vocab_size,
+            });
+        }
+        let b = (self.vocab_size - t).saturating_sub(1).min(BINS - 2);
+        Ok(self.centres[b])
+    }
+
     /// The action seven token ids stand for (bin centres, un-normalised).
     pub fn decode(&self, tokens: &[u32; ACTION_DIM]) -> Result<Action, TokenizerError> {
         let s = &self.stats;
         let mut out = [0.0; ACTION_DIM];
         for (d, &t) in tokens.iter().enumerate() {
-            let t = t as usize;
-            if t < self.first_id() || t >= self.vocab_size {
-                return Err(TokenizerError::NotAnAction {
-                    token: t as u32,
-                    position: d,
-                    first: self.first_id(),
-                    vocab: self.vocab_size,
-                });
-            }
-            let b = (self.vocab_size - t).saturating_sub(1).min(BINS - 2);
-            let n = self.centres[b];
+            let n = self.normalised_value(t, d)?;
             out[d] = if s.mask[d] {
                 0.5 * (n + 1.0) * (s.q99[d] - s.q01[d]) + s.q01[d]
             } else {

@@ -15,7 +15,6 @@
 use candle_core::{Device, Result, Tensor};
 use candle_nn::{linear, Linear, Module, VarBuilder};
 use verispace_common::action::ACTION_DIM;
-use verispace_common::Action;
 use verispace_nn::action_tokenizer::ActionTokenizer;
 
 /// Features of one token: the value, its sines and cosines, and the one-hot dimension.
@@ -40,22 +39,22 @@ impl ActionValueEncoder {
         })
     }
 
-    /// The features of each candidate's seven tokens, `[k, 7, features]`: the value each
-    /// token stands for (the centre of its bin, normalised to `[-1, 1]` as the tokenizer
-    /// normalises), so that the verifier reads exactly what the tokens say.
+    /// The features of each candidate's seven tokens, `[k, 7, features]`, from the value
+    /// each token stands for (the centre of its bin, normalised to `[-1, 1]`), so that the
+    /// verifier reads exactly what the tokens say.
     fn features(
         &self,
         tokenizer: &ActionTokenizer,
-        candidates: &[Action],
+        tokens: &[[u32; ACTION_DIM]],
         device: &Device,
     ) -> Result<Tensor> {
         let width = feature_width(self.frequencies);
-        let mut out = Vec::with_capacity(candidates.len() * ACTION_DIM * width);
-        for a in candidates {
-            let quantised = tokenizer
-                .decode(&tokenizer.encode(a))
-                .map_err(candle_core::Error::msg)?;
-            for (d, v) in tokenizer.normalise(&quantised).into_iter().enumerate() {
+        let mut out = Vec::with_capacity(tokens.len() * ACTION_DIM * width);
+        for ids in tokens {
+            for (d, &id) in ids.iter().enumerate() {
+                let v = tokenizer
+                    .normalised_value(id, d)
+                    .map_err(candle_core::Error::msg)?;
                 out.push(v);
                 for m in 0..self.frequencies {
                     let phase = std::f32::consts::PI * (1 << m) as f32 * v;
@@ -65,17 +64,18 @@ impl ActionValueEncoder {
                 out.extend((0..ACTION_DIM).map(|j| if j == d { 1.0 } else { 0.0 }));
             }
         }
-        Tensor::from_vec(out, (candidates.len(), ACTION_DIM, width), device)
+        Tensor::from_vec(out, (tokens.len(), ACTION_DIM, width), device)
     }
 
-    /// What to add to the candidates' token embeddings, `[k, 7, width]`.
+    /// What to add to the embeddings of the candidates' action tokens (`[k]` rows of seven
+    /// ids), `[k, 7, width]`.
     pub fn forward(
         &self,
         tokenizer: &ActionTokenizer,
-        candidates: &[Action],
+        tokens: &[[u32; ACTION_DIM]],
         device: &Device,
     ) -> Result<Tensor> {
-        let x = self.features(tokenizer, candidates, device)?;
+        let x = self.features(tokenizer, tokens, device)?;
         self.fc2.forward(&self.fc1.forward(&x)?.gelu()?)
     }
 }
@@ -85,6 +85,7 @@ mod tests {
     use super::*;
     use candle_core::DType;
     use candle_nn::VarMap;
+    use verispace_common::Action;
     use verispace_nn::action_tokenizer::ActionStats;
 
     fn tokenizer() -> ActionTokenizer {
@@ -106,7 +107,7 @@ mod tests {
         let enc = ActionValueEncoder::new(3, 16, vb).unwrap();
         let tok = tokenizer();
         let a = Action([0.03, -0.03, 0.0, 0.0, 0.0, 0.125, 1.0]);
-        let f = enc.features(&tok, &[a], &Device::Cpu).unwrap();
+        let f = enc.features(&tok, &[tok.encode(&a)], &Device::Cpu).unwrap();
         assert_eq!(f.dims(), &[1, 7, feature_width(3)]);
         let rows: Vec<Vec<f32>> = f.squeeze(0).unwrap().to_vec2().unwrap();
         // The value is the bin centre's, within a bin (2/255) of the normalised action.
@@ -140,8 +141,8 @@ mod tests {
         let at = |dx: f32| Action([dx, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
         let starts: Vec<f32> = (0..20).map(|i| -0.03 + 0.0015 * i as f32).collect();
         let embed = |offset: f32| -> Vec<Vec<f32>> {
-            let actions: Vec<Action> = starts.iter().map(|x| at(x + offset)).collect();
-            let out = enc.forward(&tok, &actions, &Device::Cpu).unwrap();
+            let tokens: Vec<_> = starts.iter().map(|x| tok.encode(&at(x + offset))).collect();
+            let out = enc.forward(&tok, &tokens, &Device::Cpu).unwrap();
             out.narrow(1, 0, 1)
                 .unwrap()
                 .squeeze(1)

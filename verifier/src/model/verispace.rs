@@ -307,18 +307,17 @@ impl VeriSpace {
     /// The candidates' action tokens embedded, `[k, 7, hidden]`: the decoder's embeddings of
     /// their ids, plus the learned embedding of their values where the model has one.
     fn candidate_embeds(&self, candidates: &[Action]) -> Result<Tensor> {
-        let ids: Vec<u32> = candidates
-            .iter()
-            .flat_map(|a| self.actions.encode(a))
-            .collect();
-        let tokens = self.decoder.embed(&Tensor::from_vec(
+        let tokens: Vec<[u32; ACTION_DIM]> =
+            candidates.iter().map(|a| self.actions.encode(a)).collect();
+        let ids = tokens.iter().flatten().copied().collect();
+        let embeds = self.decoder.embed(&Tensor::from_vec(
             ids,
             (candidates.len(), ACTION_DIM),
             &self.device,
         )?)?;
         match &self.action_values {
-            Some(enc) => tokens + enc.forward(&self.actions, candidates, &self.device)?,
-            None => Ok(tokens),
+            Some(enc) => embeds + enc.forward(&self.actions, &tokens, &self.device)?,
+            None => Ok(embeds),
         }
     }
 

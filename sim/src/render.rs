@@ -160,6 +160,15 @@ pub struct Frame {
 
 /// The direction light comes from, base frame (normalised when used).
 const LIGHT: [f32; 3] = [0.35, 0.25, 1.0];
+
+/// Where the shadow of `point` falls on the table plane (`z = 0`): the point moved away from
+/// the light until it meets the table. It is exact for a shadow on the table; on top of an
+/// object the real shadow lies closer to the point, by the object's height times the light's
+/// slant (at most a few centimetres here).
+pub fn table_shadow(point: Point3<f32>) -> Point3<f32> {
+    let light = Vector3::from(LIGHT);
+    point - light * (point.z / light.z)
+}
 const AMBIENT: f32 = 0.4;
 const BACKGROUND: [f32; 3] = [0.2, 0.2, 0.22];
 

@@ -169,10 +169,14 @@ fn a_raised_object_casts_a_shadow_that_moves_away_with_its_height() {
             }
         }
         let centroid = sum / n.max(1) as f32;
-        (n, (centroid - nalgebra::Vector2::new(0.4, 0.0)).norm())
+        (
+            n,
+            centroid,
+            (centroid - nalgebra::Vector2::new(0.4, 0.0)).norm(),
+        )
     };
-    let (low_pixels, low_offset) = shadow(0.03);
-    let (high_pixels, high_offset) = shadow(0.15);
+    let (low_pixels, _, low_offset) = shadow(0.03);
+    let (high_pixels, high_centroid, high_offset) = shadow(0.15);
     assert!(
         low_pixels > 30 && high_pixels > 30,
         "{low_pixels} / {high_pixels} shadow pixels"
@@ -180,5 +184,12 @@ fn a_raised_object_casts_a_shadow_that_moves_away_with_its_height() {
     assert!(
         high_offset > low_offset + 0.03,
         "the shadow's offset does not grow with height: {low_offset} m at 3 cm, {high_offset} m at 15 cm"
+    );
+    // Under parallel light a box's shadow is symmetric about its centre's shadow; at 15 cm the
+    // box hides none of it from the camera, so the centroid is that point.
+    let predicted = render::table_shadow(Point3::new(0.4, 0.0, 0.15));
+    assert!(
+        (high_centroid - predicted.xy().coords).norm() < 0.005,
+        "shadow centroid {high_centroid:?}, table_shadow says {predicted:?}"
     );
 }

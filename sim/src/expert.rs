@@ -6,7 +6,8 @@
 //! switches: the height it aims for falls in proportion to the remaining horizontal distance
 //! to the grasp or release point, so a small position error gives a small change of action.
 //! Above the source it aligns and descends, closes, lifts, carries over the target,
-//! descends, opens and backs off upwards.
+//! descends, opens and backs off upwards. Fingers found closed on nothing (a learned policy
+//! driving, as in DAgger) open again while the approach goes on.
 
 use nalgebra::Vector3;
 use verispace_common::Action;
@@ -80,8 +81,8 @@ pub fn act(world: &World) -> Action {
         return cmd(goal, ee_yaw, if ready { 1.0 } else { 0.0 });
     }
 
-    // Not holding the source: open if closed (on nothing, or on the wrong object), rising.
-    if !open || world.held().is_some() {
+    // Holding the wrong object: let go of it, rising off it.
+    if world.held().is_some() {
         return cmd(Vector3::new(p.x, p.y, p.z + STEP), ee_yaw, 1.0);
     }
     let src_x = src.rotation * Vector3::x();
@@ -96,7 +97,10 @@ pub fn act(world: &World) -> Action {
     let yaw_err = (yaw_goal - ee_yaw).abs();
     // Misalignment in yaw keeps the gripper a little higher, as distance does.
     let z_goal = funnel(grasp_z, xy_err + 0.05 * yaw_err);
-    let ready = xy_err <= XY_READY && yaw_err <= YAW_READY && p.z <= grasp_z + Z_READY;
+    // Fingers closed on nothing open again while the approach goes on. The motion does not
+    // depend on the fingers, which a policy sees only as a few pixels: labels that rose here
+    // would teach it to rise wherever its fingers might be closed.
+    let ready = open && xy_err <= XY_READY && yaw_err <= YAW_READY && p.z <= grasp_z + Z_READY;
     let goal = Vector3::new(src.translation.x, src.translation.y, z_goal);
     cmd(goal, yaw_goal, if ready { 0.0 } else { 1.0 })
 }

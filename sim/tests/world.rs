@@ -328,3 +328,23 @@ fn the_expert_succeeds_on_every_task() {
         assert!(successes >= 95, "{task}: expert succeeded {successes}/100");
     }
 }
+
+#[test]
+fn the_expert_opens_fingers_closed_on_nothing_without_leaving_its_approach() {
+    let layout = carrot_layout(0.0);
+    let mut closed = World::new(&layout, WorldConfig::default());
+    closed.step(&Action([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]));
+    assert!(closed.gripper_opening() < 0.5 && closed.held().is_none());
+    let open = World::new(&layout, WorldConfig::default());
+    let (a, b) = (expert::act(&closed), expert::act(&open));
+    assert_eq!(a.0[6], 1.0, "the closed fingers open");
+    // (The closing step itself may turn the gripper by a hair, hence the tolerance.)
+    assert!(
+        a.0[..6]
+            .iter()
+            .zip(&b.0[..6])
+            .all(|(x, y)| (x - y).abs() < 1e-3),
+        "the motion is the one the expert makes with open fingers: {a:?} against {b:?}"
+    );
+    assert!(a.0[2] < 0.0, "the approach descends from home: {a:?}");
+}

@@ -13,7 +13,8 @@
 //! reaches the patches only through the decoder's attention). So training adds a pointing
 //! loss, the stand-in for that pretraining: channel `i` of the policy's keypoint layer is
 //! trained, by a softmax over the patches, on where the privileged pose of object name `i` (or
-//! of the gripper) projects (spread bilinearly over the nearest patch centres), and a linear
+//! of the gripper, or the gripper's shadow on the table) projects (spread bilinearly over the
+//! nearest patch centres), and a linear
 //! read-out of each patch's own grid position keeps "where" in the patch features too. A second
 //! auxiliary loss teaches the decoder to read that geometry: from the hidden state at each of
 //! the seven action positions, a linear head regresses the privileged quantities the expert
@@ -38,7 +39,7 @@ use verispace_dataset::{dataset_files, Demo, Reader};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy, PolicyConfig, PolicyInput};
 use verispace_nn::text::TextTokenizer;
-use verispace_sim::render::PinholeCamera;
+use verispace_sim::render::{table_shadow, PinholeCamera};
 
 use crate::progress::{bar, warmup_lr, RunningMeans};
 
@@ -98,6 +99,12 @@ pub struct TrainPolicyOptions {
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
+    /// Decode the action tokens in parallel (`PolicyConfig::parallel_decoding`) rather than
+    /// one after another. With `--resume` it switches a checkpoint that decodes them one after
+    /// another, whose weights then fine-tune into it.
+    #[arg(long)]
+    #[serde(default)]
+    pub parallel_decoding: bool,
     /// Show a progress bar on stderr.
     #[arg(skip = true)]
     #[serde(skip)]
@@ -226,8 +233,18 @@ fn state_scale(samples: &[Sample]) -> [f32; STATE_DIM] {
 
 /// Name of the pointing head that finds the gripper; the other heads are the objects' names.
 const GRIPPER_HEAD: &str = "gripper";
+/// Name of the pointing head that finds the gripper's shadow on the table.
+///
+/// From one camera, a gripper high above and towards the camera projects where one low over
+/// the source does (the viewing ray through the source runs at about 45 degrees); policies
+/// without this head closed their fingers at such points, 5-8 cm from the source. The shadow
+/// is what tells the two apart: it lies under the gripper, offset by its height along the
+/// light's slant, so the gripper's and its shadow's image points together fix where the
+/// gripper is over the table and how high.
+const GRIPPER_SHADOW_HEAD: &str = "gripper shadow";
 
-/// The pointing heads: one per object name in the demonstrations, then the gripper.
+/// The pointing heads: one per object name in the demonstrations, then the gripper and its
+/// shadow. Appending keeps the channels of checkpoints trained before the shadow head.
 fn pointing_heads(demos: &[Demo]) -> Vec<String> {
     let mut names: Vec<String> = demos
         .iter()
@@ -236,6 +253,7 @@ fn pointing_heads(demos: &[Demo]) -> Vec<String> {
     names.sort();
     names.dedup();
     names.push(GRIPPER_HEAD.to_string());
+    names.push(GRIPPER_SHADOW_HEAD.to_string());
     names
 }
 
@@ -306,13 +324,14 @@ fn points(demo: &Demo, t: usize, heads: &[String], cfg: &PolicyConfig) -> Vec<Po
             }
         }
     }
-    if let Some(p) = demo
-        .ee_pos
-        .as_ref()
-        .zip(head(GRIPPER_HEAD))
-        .and_then(|(ee, h)| point(h, ee[t]))
-    {
-        out.push(p);
+    if let Some(ee) = &demo.ee_pos {
+        let ee = Point3::from(ee[t]);
+        let shadow = table_shadow(ee);
+        for (name, p) in [(GRIPPER_HEAD, ee), (GRIPPER_SHADOW_HEAD, shadow)] {
+            if let Some(p) = head(name).and_then(|h| point(h, p.into())) {
+                out.push(p);
+            }
+        }
     }
     out
 }
@@ -487,7 +506,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
 
     let (demos, held_out) = load(options)?;
     let text = TextTokenizer::from_file(&options.tokenizer, true)?;
-    let cfg = match resume_from {
+    let mut cfg = match resume_from {
         Some(_) => policy::read_checkpoint_config(&options.out)?,
         None => PolicyConfig::tiny(
             text.vocab_size(),
@@ -500,6 +519,9 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
             ),
         ),
     };
+    if options.parallel_decoding {
+        cfg.parallel_decoding = true;
+    }
     let (model, mut varmap) = policy::init(cfg.clone(), text.clone(), &device)?;
     if resume_from.is_some() {
         varmap
@@ -509,9 +531,9 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
     let heads = pointing_heads(&demos);
     anyhow::ensure!(
         heads.len() <= cfg.keypoints,
-        "the demonstrations name {} objects and the gripper, {} in all, but the policy has {} \
-         keypoint channels to point at them with",
-        heads.len() - 1,
+        "the demonstrations name {} objects, with the gripper and its shadow {} in all, but the \
+         policy has {} keypoint channels to point at them with",
+        heads.len() - 2,
         heads.len(),
         cfg.keypoints
     );
@@ -700,11 +722,14 @@ mod tests {
             .unwrap()
             .unwrap();
         let heads = pointing_heads(std::slice::from_ref(&demo));
-        assert_eq!(heads.last().map(String::as_str), Some(GRIPPER_HEAD));
+        assert_eq!(
+            &heads[heads.len() - 2..],
+            [GRIPPER_HEAD, GRIPPER_SHADOW_HEAD].map(String::from)
+        );
         let cfg = PolicyConfig::tiny(1003, action_stats(demo.actions.iter()));
         let points = points(&demo, 0, &heads, &cfg);
-        // Every object and the gripper are in view at the start.
-        assert_eq!(points.len(), demo.object_names.len() + 1);
+        // Every object, the gripper and its shadow are in view at the start.
+        assert_eq!(points.len(), demo.object_names.len() + 2);
         let carrot = heads.iter().position(|h| h == "carrot").unwrap();
         let point = points.iter().find(|p| p.head == carrot).unwrap();
         let total: f32 = point.weights.iter().map(|(_, w)| w).sum();

@@ -1,5 +1,6 @@
 //! `verispace train-policy` on a handful of demonstrations: it writes a checkpoint that loads,
-//! and `--resume` continues from the step it stopped at.
+//! and `--resume` continues from the step it stopped at, switching to parallel decoding when
+//! asked.
 
 use verispace_cli::collect::{collect, CollectOptions};
 use verispace_cli::train_policy::{train_policy, TrainPolicyOptions};
@@ -38,6 +39,7 @@ fn training_writes_checkpoints_and_resumes() {
         state_weight: 1.0,
         seed: 0,
         resume: false,
+        parallel_decoding: false,
         progress: false,
     };
     let report = train_policy(&options).unwrap();
@@ -52,9 +54,15 @@ fn training_writes_checkpoints_and_resumes() {
     assert_eq!(state["step"], 4);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
 
-    // Resume to step 6: the weights change, the step count goes on from 4.
+    let policy =
+        verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
+    assert!(!policy.config().parallel_decoding);
+
+    // Resume to step 6 in parallel decoding: the weights change, the step count goes on
+    // from 4.
     options.steps = 6;
     options.resume = true;
+    options.parallel_decoding = true;
     train_policy(&options).unwrap();
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(options.out.join("train_state.json")).unwrap(),
@@ -68,6 +76,7 @@ fn training_writes_checkpoints_and_resumes() {
 
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
+    assert!(policy.config().parallel_decoding);
     let stats = &policy.config().action_stats;
     assert!(stats.q01[0] < 0.0 && stats.q99[0] > 0.0, "{stats:?}");
     assert!(!stats.mask[6], "the gripper is not normalised");

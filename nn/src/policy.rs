@@ -3,15 +3,17 @@
 //!
 //! Like OpenVLA it sees only the RGB image and the instruction: the vision tower's patch
 //! tokens, projected to the decoder's width, one keypoint token, then the prompt `In: What
-//! action should the robot take to {instruction}?\nOut:`, then seven action tokens decoded one
-//! at a time (256 bins per dimension, the last 256 ids of the vocabulary,
-//! [`crate::action_tokenizer`]). The prompt is padded at its front with spaces to a fixed
-//! length so that every instruction puts the action tokens at the same positions, in training
-//! and in inference alike. Decoding is restricted to the action tokens, which is what a VLA's
-//! action head amounts to.
+//! action should the robot take to {instruction}?\nOut:`, then seven action tokens (256 bins
+//! per dimension, the last 256 ids of the vocabulary, [`crate::action_tokenizer`]), decoded in
+//! parallel from placeholder inputs as OpenVLA-OFT does, or one at a time as OpenVLA does
+//! ([`PolicyConfig::parallel_decoding`]). The prompt is padded at its front with spaces to a
+//! fixed length so that every instruction puts the action tokens at the same positions, in
+//! training and in inference alike. Decoding is restricted to the action tokens, which is what
+//! a VLA's action head amounts to.
 //!
-//! Two departures from OpenVLA are there to make a policy this small learnable from a few
-//! thousand demonstration frames on a CPU; both still read only the image and the instruction:
+//! Two further departures from OpenVLA are there to make a policy this small learnable from a
+//! few thousand demonstration frames on a CPU; both still read only the image and the
+//! instruction:
 //! - The image, keypoint and prompt tokens form a prefix that attends in both directions, as
 //!   PaliGemma's does (the base of pi0 and pi0-FAST), so the patches can see the instruction.
 //! - A spatial-softmax keypoint layer ([`Keypoints`]) summarises where things are in one token,
@@ -19,8 +21,9 @@
 //!   having to learn to search the 64 patches for it (with patch tokens alone, behaviour
 //!   cloning had not learnt which way to move sideways).
 //!
-//! Sampling encodes the image and the prompt once and forks the KV cache for the `k`
-//! samples, so `k` samples cost one prefix and seven batched decoding steps.
+//! Sampling encodes the image and the prompt once. In parallel decoding the same pass yields
+//! all seven distributions, and the `k` samples are drawn from them; in sequential decoding the
+//! KV cache is forked for the `k` samples, which then cost seven batched decoding steps.
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -44,6 +47,14 @@ pub struct PolicyConfig {
     /// Prompt tokens after padding; longer prompts are refused.
     pub prompt_tokens: usize,
     pub action_stats: ActionStats,
+    /// Decode the seven action tokens in parallel, as OpenVLA-OFT does: the positions after
+    /// the prefix take a placeholder input instead of the previous dimension's token, so each
+    /// dimension is predicted from the image and the instruction alone, all in one pass, and
+    /// no dimension is fed the embedding of a token drawn for another (the base policy's
+    /// action-token embeddings do not order the bins; see the verifier's value embedding).
+    /// `false`, the default, decodes them one after another, as OpenVLA does.
+    #[serde(default)]
+    pub parallel_decoding: bool,
 }
 
 impl PolicyConfig {
@@ -62,6 +73,7 @@ impl PolicyConfig {
             keypoints: 16,
             prompt_tokens: 24,
             action_stats,
+            parallel_decoding: false,
         }
     }
 }
@@ -273,14 +285,14 @@ impl BasePolicy {
         let (prefix, patches, keypoint_logits) = self.prefix(inputs, Mode::Training)?;
         let flat: Vec<u32> = targets.iter().flat_map(|t| t.iter().copied()).collect();
         let ids = Tensor::from_vec(flat, (b, ACTION_DIM), &self.device)?;
-        // The first six action tokens are inputs; the prefix's last position predicts the first.
-        let embeds = Tensor::cat(
-            &[
-                &prefix,
-                &self.decoder.embed(&ids.narrow(1, 0, ACTION_DIM - 1)?)?,
-            ],
-            1,
-        )?;
+        // The prefix's last position predicts the first token, the six positions after it the
+        // others; their inputs are the first six tokens (teacher forcing) or placeholders.
+        let inputs = if self.cfg.parallel_decoding {
+            self.placeholders(b)?
+        } else {
+            ids.narrow(1, 0, ACTION_DIM - 1)?
+        };
+        let embeds = Tensor::cat(&[&prefix, &self.decoder.embed(&inputs)?], 1)?;
         let mut cache = self.decoder.new_cache();
         let out = self.decoder.forward_prefix_lm(
             &embeds,
@@ -330,6 +342,74 @@ impl BasePolicy {
         temperature: f32,
         rng: &mut impl Rng,
     ) -> std::result::Result<Vec<Action>, PolicyModelError> {
+        let tokens = if self.cfg.parallel_decoding {
+            self.sample_parallel(input, k, temperature, rng)?
+        } else {
+            self.sample_sequential(input, k, temperature, rng)?
+        };
+        tokens
+            .iter()
+            .map(|t| {
+                self.actions
+                    .decode(t)
+                    .map_err(|e| PolicyModelError::Actions(e.to_string()))
+            })
+            .collect()
+    }
+
+    /// `[batch, 6]` placeholder ids: the inputs of the action positions in parallel decoding.
+    fn placeholders(&self, batch: usize) -> Result<Tensor> {
+        Tensor::full(self.pad_id, (batch, ACTION_DIM - 1), &self.device)
+    }
+
+    /// Parallel decoding: one pass over the prefix and the placeholders gives all seven
+    /// distributions, which do not depend on one another, so the `k` samples draw from them
+    /// without running the decoder again.
+    fn sample_parallel(
+        &self,
+        input: &PolicyInput,
+        k: usize,
+        temperature: f32,
+        rng: &mut impl Rng,
+    ) -> Result<Vec<[u32; ACTION_DIM]>> {
+        let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
+        let embeds = Tensor::cat(&[&prefix, &self.decoder.embed(&self.placeholders(1)?)?], 1)?;
+        let mut cache = self.decoder.new_cache();
+        let out = self.decoder.forward_prefix_lm(
+            &embeds,
+            &mut cache,
+            true,
+            Mode::Inference,
+            prefix.dim(1)?,
+        )?;
+        let first = self.actions.first_id();
+        let rows: Vec<Vec<f32>> = out
+            .logits
+            .expect("asked for logits")
+            .narrow(1, prefix.dim(1)? - 1, ACTION_DIM)?
+            .squeeze(0)?
+            .narrow(1, first, BINS)?
+            .to_vec2()?;
+        Ok((0..k)
+            .map(|_| {
+                let mut t = [0u32; ACTION_DIM];
+                for (id, row) in t.iter_mut().zip(&rows) {
+                    *id = (first + pick(row, temperature, rng)) as u32;
+                }
+                t
+            })
+            .collect())
+    }
+
+    /// Sequential decoding: the prefix once, its KV cache forked for the `k` samples, then
+    /// one batched decoding step per dimension, each fed the tokens just drawn.
+    fn sample_sequential(
+        &self,
+        input: &PolicyInput,
+        k: usize,
+        temperature: f32,
+        rng: &mut impl Rng,
+    ) -> Result<Vec<[u32; ACTION_DIM]>> {
         let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
         let mut cache = self.decoder.new_cache();
         let out = self.decoder.forward_prefix_lm(
@@ -369,14 +449,7 @@ impl BasePolicy {
                 logits = out.logits.expect("asked for logits").squeeze(1)?;
             }
         }
-        tokens
-            .iter()
-            .map(|t| {
-                self.actions
-                    .decode(t)
-                    .map_err(|e| PolicyModelError::Actions(e.to_string()))
-            })
-            .collect()
+        Ok(tokens)
     }
 }
 
@@ -541,8 +614,13 @@ mod tests {
 
     /// A policy small enough for unit tests, with the tiny configuration's layout.
     fn small() -> (BasePolicy, VarMap) {
+        small_with(true)
+    }
+
+    fn small_with(parallel_decoding: bool) -> (BasePolicy, VarMap) {
         let text = text();
         let mut cfg = PolicyConfig::tiny(text.vocab_size(), stats());
+        cfg.parallel_decoding = parallel_decoding;
         cfg.vision.image_size = 32;
         cfg.vision.patch_size = 8;
         cfg.decoder.hidden_size = 32;
@@ -565,7 +643,13 @@ mod tests {
 
     #[test]
     fn sampling_gives_k_actions_and_temperature_zero_is_greedy() {
-        let (policy, _vm) = small();
+        for parallel in [true, false] {
+            sampling_gives_k_actions_and_temperature_zero_is_greedy_with(parallel);
+        }
+    }
+
+    fn sampling_gives_k_actions_and_temperature_zero_is_greedy_with(parallel: bool) {
+        let (policy, _vm) = small_with(parallel);
         let input = policy
             .input(&image(0), 48, 40, "put carrot on plate")
             .unwrap();
@@ -605,6 +689,44 @@ mod tests {
             "a higher temperature spreads the samples"
         );
         assert!(spread(2.0) > 16);
+    }
+
+    #[test]
+    fn parallel_decoding_predicts_each_dimension_without_the_tokens_before_it() {
+        let targets = |policy: &BasePolicy| {
+            [-0.03f32, 0.02].map(|dx| {
+                policy
+                    .action_tokenizer()
+                    .encode(&Action([dx, 0.01, -0.02, 0.0, 0.0, 0.1, 1.0]))
+            })
+        };
+        // The hidden states that predict the seven tokens, for two targets that differ in
+        // their first dimension only.
+        let contexts = |policy: &BasePolicy| {
+            let input = policy
+                .input(&image(5), 48, 40, "put carrot on plate")
+                .unwrap();
+            targets(policy).map(|t| {
+                policy
+                    .loss_with_features(&[&input], &[t], 0.0)
+                    .unwrap()
+                    .action_context
+            })
+        };
+        let difference = |[a, b]: [Tensor; 2]| -> f32 {
+            (a - b)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar()
+                .unwrap()
+        };
+        let (parallel, _vm) = small_with(true);
+        assert_eq!(difference(contexts(&parallel)), 0.0);
+        let (sequential, _vm) = small_with(false);
+        assert!(difference(contexts(&sequential)) > 0.0);
     }
 
     #[test]
@@ -648,7 +770,13 @@ mod tests {
 
     #[test]
     fn behaviour_cloning_reaches_every_weight_and_fits_a_batch() {
-        let (policy, vm) = small();
+        for parallel in [true, false] {
+            behaviour_cloning_reaches_every_weight_and_fits_a_batch_with(parallel);
+        }
+    }
+
+    fn behaviour_cloning_reaches_every_weight_and_fits_a_batch_with(parallel: bool) {
+        let (policy, vm) = small_with(parallel);
         let a = policy
             .input(&image(0), 48, 40, "put carrot on plate")
             .unwrap();

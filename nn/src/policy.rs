@@ -362,6 +362,34 @@ impl BasePolicy {
         Tensor::full(self.pad_id, (batch, ACTION_DIM - 1), &self.device)
     }
 
+    /// One inference pass over `input`'s prefix, followed by the six placeholders when
+    /// `with_placeholders`: the logits from the prefix's last position on (`[1, 1, vocab]`, or
+    /// `[1, 7, vocab]` with the placeholders) and the KV cache.
+    fn decode_prefix(
+        &self,
+        input: &PolicyInput,
+        with_placeholders: bool,
+    ) -> Result<(Tensor, KvCache)> {
+        let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
+        let prefix_len = prefix.dim(1)?;
+        let embeds = if with_placeholders {
+            Tensor::cat(&[&prefix, &self.decoder.embed(&self.placeholders(1)?)?], 1)?
+        } else {
+            prefix
+        };
+        let mut cache = self.decoder.new_cache();
+        let out = self.decoder.forward_prefix_lm(
+            &embeds,
+            &mut cache,
+            true,
+            Mode::Inference,
+            prefix_len,
+        )?;
+        let logits = out.logits.expect("asked for logits");
+        let rows = logits.dim(1)? - (prefix_len - 1);
+        Ok((logits.narrow(1, prefix_len - 1, rows)?, cache))
+    }
+
     /// Parallel decoding: one pass over the prefix and the placeholders gives all seven
     /// distributions, which do not depend on one another, so the `k` samples draw from them
     /// without running the decoder again.
@@ -372,24 +400,9 @@ impl BasePolicy {
         temperature: f32,
         rng: &mut impl Rng,
     ) -> Result<Vec<[u32; ACTION_DIM]>> {
-        let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
-        let embeds = Tensor::cat(&[&prefix, &self.decoder.embed(&self.placeholders(1)?)?], 1)?;
-        let mut cache = self.decoder.new_cache();
-        let out = self.decoder.forward_prefix_lm(
-            &embeds,
-            &mut cache,
-            true,
-            Mode::Inference,
-            prefix.dim(1)?,
-        )?;
+        let (logits, _) = self.decode_prefix(input, true)?;
         let first = self.actions.first_id();
-        let rows: Vec<Vec<f32>> = out
-            .logits
-            .expect("asked for logits")
-            .narrow(1, prefix.dim(1)? - 1, ACTION_DIM)?
-            .squeeze(0)?
-            .narrow(1, first, BINS)?
-            .to_vec2()?;
+        let rows: Vec<Vec<f32>> = logits.squeeze(0)?.narrow(1, first, BINS)?.to_vec2()?;
         Ok((0..k)
             .map(|_| {
                 let mut t = [0u32; ACTION_DIM];
@@ -410,22 +423,8 @@ impl BasePolicy {
         temperature: f32,
         rng: &mut impl Rng,
     ) -> Result<Vec<[u32; ACTION_DIM]>> {
-        let (prefix, _, _) = self.prefix(&[input], Mode::Inference)?;
-        let mut cache = self.decoder.new_cache();
-        let out = self.decoder.forward_prefix_lm(
-            &prefix,
-            &mut cache,
-            true,
-            Mode::Inference,
-            prefix.dim(1)?,
-        )?;
-        let last = prefix.dim(1)? - 1;
-        let mut logits = out
-            .logits
-            .expect("asked for logits")
-            .narrow(1, last, 1)?
-            .squeeze(1)?
-            .repeat((k, 1))?;
+        let (logits, cache) = self.decode_prefix(input, false)?;
+        let mut logits = logits.squeeze(1)?.repeat((k, 1))?;
         let mut cache: KvCache = cache.expand(k)?;
         let first = self.actions.first_id();
         let mut tokens = vec![[0u32; ACTION_DIM]; k];

@@ -100,11 +100,16 @@ mod tests {
         .unwrap()
     }
 
-    #[test]
-    fn features_carry_the_quantised_value_and_the_dimension() {
+    /// A freshly initialised encoder (its weights live as long as the encoder's tensors do).
+    fn encoder(frequencies: usize, width: usize) -> ActionValueEncoder {
         let weights = VarMap::new();
         let vb = VarBuilder::from_varmap(&weights, DType::F32, &Device::Cpu);
-        let enc = ActionValueEncoder::new(3, 16, vb).unwrap();
+        ActionValueEncoder::new(frequencies, width, vb).unwrap()
+    }
+
+    #[test]
+    fn features_carry_the_quantised_value_and_the_dimension() {
+        let enc = encoder(3, 16);
         let tok = tokenizer();
         let a = Action([0.03, -0.03, 0.0, 0.0, 0.0, 0.125, 1.0]);
         let f = enc.features(&tok, &[tok.encode(&a)], &Device::Cpu).unwrap();
@@ -132,9 +137,7 @@ mod tests {
 
     #[test]
     fn neighbouring_bins_embed_closer_than_distant_ones() {
-        let weights = VarMap::new();
-        let vb = VarBuilder::from_varmap(&weights, DType::F32, &Device::Cpu);
-        let enc = ActionValueEncoder::new(4, 32, vb).unwrap();
+        let enc = encoder(4, 32);
         let tok = tokenizer();
         // Twenty translations across the first half of the range, each beside its neighbour
         // one bin (0.24 mm) up and a value half the range (3 cm) up.

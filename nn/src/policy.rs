@@ -38,7 +38,11 @@ use crate::text::TextTokenizer;
 use crate::vision::{Keypoints, Projector, VisionConfig, VisionEncoder};
 
 /// The policy's shape and its action statistics (stored in the checkpoint's `config.json`).
+/// Unknown fields are refused: a checkpoint from a newer build must not load into one that
+/// would silently run it differently (an older build once decoded a parallel-decoding
+/// checkpoint one token after another).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     pub vision: VisionConfig,
     pub decoder: DecoderConfig,
@@ -842,6 +846,15 @@ mod tests {
             back.sample(&input, 4, 1.0, &mut rng.clone()).unwrap(),
             policy.sample(&input, 4, 1.0, &mut rng).unwrap()
         );
+        // A field this build does not know is refused, not ignored.
+        let config_path = dir.join("config.json");
+        let written = std::fs::read_to_string(&config_path).unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&written).unwrap();
+        json["policy"]["decoding_from_the_future"] = serde_json::json!(true);
+        std::fs::write(&config_path, json.to_string()).unwrap();
+        let err = read_checkpoint_config(&dir).err().expect("refused");
+        assert!(err.to_string().contains("decoding_from_the_future"), "{err}");
+        std::fs::write(&config_path, written).unwrap();
         std::fs::remove_file(dir.join("model.safetensors")).unwrap();
         assert!(load_checkpoint(&dir, &Device::Cpu).is_err());
         std::fs::remove_dir_all(&dir).ok();

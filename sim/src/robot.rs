@@ -10,6 +10,7 @@ use verispace_common::protocol::{self, ActionMsg, Rejection};
 use verispace_common::{keys, Action, Limits};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
+use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
 use crate::env::Episode;
@@ -93,8 +94,12 @@ impl FabricRobot {
             .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let step = obs.step;
         let started = Instant::now();
+        // Zenoh's default for a put is to drop it when a transmission queue stays full for
+        // a millisecond, which a frame of several hundred kilobytes can meet on a loaded host;
+        // a dropped observation would stall the step until the timeout.
         self.session
             .put(keys::observation(&self.id), protocol::encode(&obs))
+            .congestion_control(CongestionControl::Block)
             .await?;
         let deadline = tokio::time::Instant::now() + timeout;
         let limits = Limits::default();

@@ -7,6 +7,7 @@ use verispace_common::protocol::{self, ActionMsg, DecisionRecord, Rejection};
 use verispace_common::{keys, Observation};
 use zenoh::handlers::FifoChannelHandler;
 use zenoh::pubsub::Subscriber;
+use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
 pub use verispace_cli::launch::{
@@ -121,8 +122,10 @@ impl TestRobot {
     }
 
     pub async fn publish_raw(&self, bytes: Vec<u8>) {
+        // As the simulated robot does: a dropped frame would stall the step (see sim's robot).
         self.session
             .put(keys::observation(&self.id), bytes)
+            .congestion_control(CongestionControl::Block)
             .await
             .unwrap();
     }

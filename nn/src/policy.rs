@@ -853,7 +853,10 @@ mod tests {
         json["policy"]["decoding_from_the_future"] = serde_json::json!(true);
         std::fs::write(&config_path, json.to_string()).unwrap();
         let err = read_checkpoint_config(&dir).err().expect("refused");
-        assert!(err.to_string().contains("decoding_from_the_future"), "{err}");
+        assert!(
+            err.to_string().contains("decoding_from_the_future"),
+            "{err}"
+        );
         std::fs::write(&config_path, written).unwrap();
         std::fs::remove_file(dir.join("model.safetensors")).unwrap();
         assert!(load_checkpoint(&dir, &Device::Cpu).is_err());

@@ -5,6 +5,10 @@
 //! behaviour cloning needs. Its motions are smooth funnels rather than phases with sharp
 //! switches: the height it aims for falls in proportion to the remaining horizontal distance
 //! to the grasp or release point, so a small position error gives a small change of action.
+//! The funnel has a flat bottom as wide as the tolerances it closes and opens within, and
+//! those tolerances sit inside the grasp rule's: a policy that imitates it to within what
+//! it can see in the image (about a centimetre, a few degrees of yaw) is told to descend and
+//! close where the expert itself would, rather than to hover until it is exact.
 //! Above the source it aligns and descends, closes, lifts, carries over the target,
 //! descends, opens and backs off upwards. Fingers found closed on nothing (a learned policy
 //! driving, as in DAgger) open again while the approach goes on.
@@ -22,12 +26,15 @@ const CLEARANCE: f32 = 0.08;
 /// Height of the funnel per metre of horizontal distance: the target height rises this fast
 /// with the distance still to go.
 const FUNNEL_SLOPE: f32 = 2.5;
-/// How close in xy the gripper must be to close or open, metres.
-const XY_READY: f32 = 0.01;
-/// How close in yaw to close, radians.
-const YAW_READY: f32 = 0.15;
-/// How close in height to the grasp or release point to close or open, metres.
-const Z_READY: f32 = 0.01;
+/// How close in xy the gripper must be to close or open, metres: the grasp rule holds an
+/// object up to 1.5 cm off the fingers' centre along their width (more along an elongated
+/// object's grip section).
+const XY_READY: f32 = 0.012;
+/// How close in yaw to close, radians: half the grasp rule's default tolerance.
+const YAW_READY: f32 = 0.3;
+/// How close in height to the grasp or release point to close or open, metres: the grasp
+/// rule accepts 2 cm.
+const Z_READY: f32 = 0.012;
 /// Fraction of the yaw error corrected per step.
 const YAW_GAIN: f32 = 0.6;
 
@@ -60,8 +67,11 @@ pub fn act(world: &World) -> Action {
         ])
     };
     let travel_z = highest_top(world) + CLEARANCE;
-    // The height to aim for at horizontal distance `d` from a point at height `z0`.
-    let funnel = |z0: f32, d: f32| z0 + (FUNNEL_SLOPE * d).min((travel_z - z0).max(CLEARANCE));
+    // The height to aim for at horizontal distance `d` from a point at height `z0`; within
+    // `XY_READY` of it, the point's own height.
+    let funnel = |z0: f32, d: f32| {
+        z0 + (FUNNEL_SLOPE * (d - XY_READY).max(0.0)).min((travel_z - z0).max(CLEARANCE))
+    };
 
     if world.source_on_target() {
         // Done: back off upwards with the gripper open.
@@ -95,8 +105,9 @@ pub fn act(world: &World) -> Action {
     let grasp_z = src.translation.z.max(WORKSPACE_MIN[2]);
     let xy_err = (src.translation.vector - p).xy().norm();
     let yaw_err = (yaw_goal - ee_yaw).abs();
-    // Misalignment in yaw keeps the gripper a little higher, as distance does.
-    let z_goal = funnel(grasp_z, xy_err + 0.05 * yaw_err);
+    // Misalignment in yaw beyond the tolerance keeps the gripper a little higher, as
+    // distance does.
+    let z_goal = funnel(grasp_z, xy_err + 0.05 * (yaw_err - YAW_READY).max(0.0));
     // Fingers closed on nothing open again while the approach goes on. The motion does not
     // depend on the fingers, which a policy sees only as a few pixels: labels that rose here
     // would teach it to rise wherever its fingers might be closed.

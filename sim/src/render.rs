@@ -158,8 +158,11 @@ pub struct Frame {
     pub depth: Vec<f32>,
 }
 
-/// The direction light comes from, base frame (normalised when used).
-const LIGHT: [f32; 3] = [0.35, 0.25, 1.0];
+/// The direction light comes from, base frame (normalised when used). It comes from behind
+/// the table and from the side, so that shadows fall towards the camera and sideways, where
+/// the camera sees them beside what casts them rather than hidden behind it: the gap between
+/// the gripper and its shadow is the single camera's cue to the gripper's height.
+const LIGHT: [f32; 3] = [-0.3, 0.6, 1.0];
 
 /// Where the shadow of `point` falls on the table plane (`z = 0`): the point moved away from
 /// the light until it meets the table. It is exact for a shadow on the table; on top of an

@@ -108,16 +108,23 @@ pub struct Layout {
     pub pedestals: Vec<Isometry3<f32>>,
 }
 
+/// How far, in radians, the source's yaw may be from its layout orientation (0 or a quarter
+/// turn) either way.
+pub const SOURCE_YAW_JITTER: f32 = 0.25;
+
 /// The region objects are placed in.
 const LAYOUT_MIN: [f32; 2] = [0.3, -0.2];
 const LAYOUT_MAX: [f32; 2] = [0.56, 0.2];
 
 impl Layout {
     /// A random layout for `task`: source, target and one to three distractors, none
-    /// overlapping, with random yaws. The same seed gives the same layout. The task is mixed
-    /// into the seed, so that a task's demonstrations from seeds `0..n` do not place its source
-    /// where every other task's demonstrations from the same seeds place theirs: a policy
-    /// trained on all four then sees `4n` source positions, not `n`.
+    /// overlapping. The target and distractors have random yaws; the source lies in one of
+    /// two orientations a quarter turn apart, each jittered by up to [`SOURCE_YAW_JITTER`],
+    /// as SimplerEnv's episode configurations place it (its spoon lies at 0 or 90 degrees,
+    /// its block at 0). The same seed gives the same layout. The task is mixed into the seed,
+    /// so that a task's demonstrations from seeds `0..n` do not place its source where every
+    /// other task's demonstrations from the same seeds place theirs: a policy trained on all
+    /// four then sees `4n` source positions, not `n`.
     pub fn sample(task: Task, variant: Variant, seed: u64) -> Layout {
         let task_stream = (task as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
         let mut rng = StdRng::seed_from_u64(seed ^ task_stream);
@@ -162,8 +169,13 @@ impl Layout {
             let mut objects = Vec::new();
             let mut pedestals = Vec::new();
             for ((spec, role), (x, y, _)) in specs.into_iter().zip(placed) {
-                let yaw =
-                    rng.random_range(-std::f32::consts::FRAC_PI_2..std::f32::consts::FRAC_PI_2);
+                let yaw = if role == Role::Source {
+                    let quarter_turns = rng.random_range(0..2) as f32;
+                    quarter_turns * std::f32::consts::FRAC_PI_2
+                        + rng.random_range(-SOURCE_YAW_JITTER..SOURCE_YAW_JITTER)
+                } else {
+                    rng.random_range(-std::f32::consts::FRAC_PI_2..std::f32::consts::FRAC_PI_2)
+                };
                 let mut z = spec.rest_height;
                 if role == Role::Target {
                     for c in 0..variant.pedestal_cubes() {
@@ -734,7 +746,8 @@ impl World {
             }
         }
         let dark = [0.15, 0.15, 0.17];
-        let metal = [0.45, 0.45, 0.5];
+        // Bright fingers stand out against the dark palm, the objects and their own shadow.
+        let metal = [0.8, 0.8, 0.85];
         let finger = SharedShape::cuboid(FINGER_HALF[0], FINGER_HALF[1], FINGER_HALF[2]);
         let gap = self.finger_half_gap();
         for side in [1.0, -1.0] {

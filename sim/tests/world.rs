@@ -3,7 +3,7 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use verispace_common::Action;
 use verispace_sim::objects;
-use verispace_sim::world::{CollisionPolicy, Layout, Role, World, WorldConfig};
+use verispace_sim::world::{CollisionPolicy, Layout, Role, World, WorldConfig, SOURCE_YAW_JITTER};
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 fn pose(x: f32, y: f32, z: f32, yaw: f32) -> Isometry3<f32> {
@@ -277,6 +277,31 @@ fn layouts_have_one_to_three_distractors_and_no_overlaps() {
             }
         }
     }
+}
+
+#[test]
+fn the_source_lies_in_one_of_two_orientations_a_quarter_turn_apart() {
+    let mut turned = 0;
+    for seed in 0..200 {
+        let layout = Layout::sample(Task::Carrot, Variant::Nominal, seed);
+        let source = layout.objects.iter().find(|o| o.1 == Role::Source).unwrap();
+        let (_, _, yaw) = source.2.rotation.euler_angles();
+        let quarter = std::f32::consts::FRAC_PI_2;
+        let off = if yaw.abs() <= SOURCE_YAW_JITTER {
+            yaw
+        } else {
+            turned += 1;
+            yaw - quarter
+        };
+        assert!(
+            off.abs() <= SOURCE_YAW_JITTER,
+            "seed {seed}: source yaw {yaw} is neither near 0 nor near a quarter turn"
+        );
+    }
+    assert!(
+        (70..=130).contains(&turned),
+        "{turned} of 200 layouts turn the source"
+    );
 }
 
 #[test]

@@ -1,7 +1,9 @@
 //! The checkpoints the repository ships: the base policy and every VeriSpace checkpoint load
 //! with the current code, each verifier holds its variant's switches and was trained from the
 //! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
-//! verifiers score the policy's own candidates with finite scores that tell them apart.
+//! verifiers score the policy's own candidates with finite scores that tell them apart. The
+//! base-policy candidate (`models/policy-candidate`, the run in progress) loads, decodes in
+//! parallel, and samples distinct actions.
 
 use std::path::{Path, PathBuf};
 
@@ -84,4 +86,23 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
             "{name} scores every candidate alike: {scores:?}"
         );
     }
+}
+
+#[test]
+fn the_policy_candidate_loads_and_samples_in_parallel() {
+    let policy = policy::load_checkpoint(&models().join("policy-candidate"), &Device::Cpu).unwrap();
+    assert!(policy.config().parallel_decoding);
+    let task = Task::Stack;
+    let frame = Episode::new(task, Variant::Nominal, 7, &EnvConfig::default()).render();
+    let input = policy
+        .input(&frame.rgb, frame.width, frame.height, task.instruction())
+        .unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let samples = policy.sample(&input, 8, 1.0, &mut rng).unwrap();
+    assert_eq!(samples.len(), 8);
+    assert!(samples.iter().all(|a| a.0.iter().all(|v| v.is_finite())));
+    assert!(
+        samples.windows(2).any(|w| w[0].0 != w[1].0),
+        "eight samples at temperature 1 are all alike: {samples:?}"
+    );
 }

@@ -95,8 +95,8 @@ impl FabricRobot {
         let step = obs.step;
         let started = Instant::now();
         // Zenoh's default for a put is to drop it when a transmission queue stays full for
-        // a millisecond, which a frame of several hundred kilobytes can meet on a loaded host;
-        // a dropped observation would stall the step until the timeout.
+        // longer than `wait_before_drop` (1 ms, 50 ms for a fragmented frame), which a loaded
+        // host can cause; a dropped observation would stall the step until the timeout.
         self.session
             .put(keys::observation(&self.id), protocol::encode(&obs))
             .congestion_control(CongestionControl::Block)

@@ -6,7 +6,10 @@
 //! The last `val_demos` demonstrations of each file are held out and scored at every
 //! checkpoint. A checkpoint is the policy's checkpoint directory plus `train_state.json`;
 //! `--resume` continues from it with the weights, the step count and the sampling stream
-//! restored (AdamW's moment estimates start afresh).
+//! restored. AdamW's moment estimates start afresh, so a resumed run warms its learning rate
+//! up again: at full rate, the first updates with fresh moments move every weight by about
+//! the learning rate whatever its gradient, a jolt that undoes part of what the checkpoint
+//! had learnt.
 //!
 //! A real VLA starts from a vision tower pretrained on web images; ours starts from nothing, and
 //! behaviour cloning alone teaches it to localise objects very slowly (the actions' gradient
@@ -20,8 +23,9 @@
 //! the seven action positions, a linear head regresses the privileged quantities the expert
 //! acts on, standardised per dimension (source minus gripper, target minus source, whether the
 //! source is held, and the current phase's goal minus gripper). The read-out and state heads
-//! are training-only: they are not part of the checkpoint, and a resumed run starts them
-//! afresh. The policy still sees only RGB and the instruction.
+//! are training-only: they are not part of the policy's checkpoint but are kept beside it, in
+//! `train_heads.safetensors`, so that a resumed run goes on with them (a checkpoint without
+//! that file starts them afresh). The policy still sees only RGB and the instruction.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -126,6 +130,10 @@ pub struct TrainPolicyReport {
     pub train_pointing_accuracy: f32,
     pub seconds: f64,
 }
+
+/// The training-only heads' weights (the state head and the patch-position read-out), next to
+/// the checkpoint.
+const TRAIN_HEADS_FILE: &str = "train_heads.safetensors";
 
 /// The trainer's own state, next to the checkpoint.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -481,9 +489,10 @@ fn evaluate(
     Ok((loss / n.max(1) as f32, acc / n.max(1) as f32))
 }
 
-/// The learning rate of `step`: the warm-up, then constant, then the final linear decay.
-fn scheduled_lr(options: &TrainPolicyOptions, step: usize) -> f64 {
-    let lr = warmup_lr(options.lr, options.warmup, step);
+/// The learning rate of `step` in a run that started (or resumed) at `first_step`: the
+/// warm-up from `first_step`, then constant, then the final linear decay.
+fn scheduled_lr(options: &TrainPolicyOptions, first_step: usize, step: usize) -> f64 {
+    let lr = warmup_lr(options.lr, options.warmup, step - first_step);
     let decay_start = options.steps.saturating_sub(options.decay_steps);
     if options.decay_steps == 0 || step < decay_start {
         return lr;
@@ -537,10 +546,16 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         heads.len(),
         cfg.keypoints
     );
-    let aux_vars = VarMap::new();
+    let mut aux_vars = VarMap::new();
     let aux = VarBuilder::from_varmap(&aux_vars, DType::F32, &device);
     let state_head = candle_nn::linear(cfg.decoder.hidden_size, STATE_DIM, aux.pp("state"))?;
     let position_head = candle_nn::linear(cfg.vision.hidden_size, 2, aux.pp("position"))?;
+    let heads_path = options.out.join(TRAIN_HEADS_FILE);
+    if resume_from.is_some() && heads_path.exists() {
+        aux_vars
+            .load(&heads_path)
+            .with_context(|| format!("loading {}", heads_path.display()))?;
+    }
     let mut train = Vec::new();
     let mut val = Vec::new();
     for (i, demo) in demos.iter().enumerate() {
@@ -578,8 +593,9 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
     bar.set_position(first_step as u64);
     let mut recent = RunningMeans::<3>::default();
     let mut val_metrics = (f32::NAN, f32::NAN);
-    let save = |step: usize, varmap: &VarMap| -> anyhow::Result<()> {
+    let save = |step: usize, varmap: &VarMap, aux_vars: &VarMap| -> anyhow::Result<()> {
         policy::save_checkpoint(&options.out, &cfg, &text, varmap)?;
+        aux_vars.save(&heads_path)?;
         let state = TrainState {
             step,
             options: options.clone(),
@@ -588,7 +604,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         Ok(())
     };
     for step in first_step..options.steps {
-        opt.set_learning_rate(scheduled_lr(options, step));
+        opt.set_learning_rate(scheduled_lr(options, first_step, step));
         let batch: Vec<&Sample> = (0..options.batch)
             .map(|_| &data.train[rng.random_range(0..data.train.len())])
             .collect();
@@ -616,7 +632,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         let done = step + 1 == options.steps;
         if (step + 1) % options.checkpoint_every.max(1) == 0 || done {
             val_metrics = evaluate(&model, &data, options.batch, options.label_sigma)?;
-            save(step + 1, &varmap)?;
+            save(step + 1, &varmap, &aux_vars)?;
             tracing::info!(
                 step = step + 1,
                 loss = l,
@@ -662,13 +678,16 @@ mod tests {
             "seed": 0, "resume": false, "decay_steps": 20
         }))
         .unwrap();
-        assert!((scheduled_lr(&options, 4) - 0.5).abs() < 1e-12);
-        assert_eq!(scheduled_lr(&options, 50), 1.0);
-        assert_eq!(scheduled_lr(&options, 80), 1.0);
-        assert!((scheduled_lr(&options, 90) - 0.5).abs() < 1e-12);
-        assert!((scheduled_lr(&options, 99) - 0.05).abs() < 1e-12);
+        assert!((scheduled_lr(&options, 0, 4) - 0.5).abs() < 1e-12);
+        assert_eq!(scheduled_lr(&options, 0, 50), 1.0);
+        assert_eq!(scheduled_lr(&options, 0, 80), 1.0);
+        assert!((scheduled_lr(&options, 0, 90) - 0.5).abs() < 1e-12);
+        assert!((scheduled_lr(&options, 0, 99) - 0.05).abs() < 1e-12);
+        // A run resumed at step 40 warms up again from there.
+        assert!((scheduled_lr(&options, 40, 44) - 0.5).abs() < 1e-12);
+        assert_eq!(scheduled_lr(&options, 40, 50), 1.0);
         options.decay_steps = 0;
-        assert_eq!(scheduled_lr(&options, 99), 1.0);
+        assert_eq!(scheduled_lr(&options, 0, 99), 1.0);
     }
 
     #[test]

@@ -1,6 +1,6 @@
 //! `verispace train-policy` on a handful of demonstrations: it writes a checkpoint that loads,
-//! and `--resume` continues from the step it stopped at, switching to parallel decoding when
-//! asked.
+//! and `--resume` continues from the step it stopped at, and from the training-only heads,
+//! switching to parallel decoding when asked.
 
 use verispace_cli::collect::{collect, CollectOptions};
 use verispace_cli::train_policy::{train_policy, TrainPolicyOptions};
@@ -53,6 +53,14 @@ fn training_writes_checkpoints_and_resumes() {
     .unwrap();
     assert_eq!(state["step"], 4);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
+    // The training-only heads are kept beside the checkpoint for a resumed run.
+    let heads_before = candle_core::safetensors::load(
+        options.out.join("train_heads.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert!(heads_before.contains_key("state.weight"), "{:?}", heads_before.keys());
+    assert!(heads_before.contains_key("position.weight"), "{:?}", heads_before.keys());
 
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
@@ -73,6 +81,22 @@ fn training_writes_checkpoints_and_resumes() {
         before,
         std::fs::read(options.out.join("model.safetensors")).unwrap()
     );
+    // The resumed run went on from the saved heads: a fresh initialisation would sit far from
+    // them, two small steps do not.
+    let heads_after = candle_core::safetensors::load(
+        options.out.join("train_heads.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    let moved: f32 = (&heads_after["state.weight"] - &heads_before["state.weight"])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap();
+    assert!(moved > 0.0 && moved < 0.01, "the state head moved by {moved}");
 
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();

@@ -2,8 +2,7 @@
 //! with the current code, each verifier holds its variant's switches and was trained from the
 //! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
 //! verifiers score the policy's own candidates with finite scores that tell them apart. The
-//! base-policy candidate (`models/policy-candidate`, the run in progress) loads, decodes in
-//! parallel, and samples distinct actions.
+//! policy decodes its action tokens in parallel and samples distinct actions.
 
 use std::path::{Path, PathBuf};
 
@@ -89,8 +88,8 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
 }
 
 #[test]
-fn the_policy_candidate_loads_and_samples_in_parallel() {
-    let policy = policy::load_checkpoint(&models().join("policy-candidate"), &Device::Cpu).unwrap();
+fn the_shipped_policy_decodes_in_parallel_and_samples_distinct_actions() {
+    let policy = policy::load_checkpoint(&models().join("policy"), &Device::Cpu).unwrap();
     assert!(policy.config().parallel_decoding);
     let task = Task::Stack;
     let frame = Episode::new(task, Variant::Nominal, 7, &EnvConfig::default()).render();

@@ -6,6 +6,15 @@ use verispace_cli::collect::{collect, CollectOptions};
 use verispace_cli::train_policy::{train_policy, TrainPolicyOptions};
 use verispace_sim::{EnvConfig, Task};
 
+/// The training-only heads `train-policy` keeps beside the checkpoint in `dir`.
+fn training_heads(dir: &std::path::Path) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(
+        dir.join("train_heads.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap()
+}
+
 #[test]
 fn training_writes_checkpoints_and_resumes() {
     let root = std::env::temp_dir().join(format!("verispace-train-policy-{}", std::process::id()));
@@ -54,13 +63,17 @@ fn training_writes_checkpoints_and_resumes() {
     assert_eq!(state["step"], 4);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
     // The training-only heads are kept beside the checkpoint for a resumed run.
-    let heads_before = candle_core::safetensors::load(
-        options.out.join("train_heads.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
-    assert!(heads_before.contains_key("state.weight"), "{:?}", heads_before.keys());
-    assert!(heads_before.contains_key("position.weight"), "{:?}", heads_before.keys());
+    let heads_before = training_heads(&options.out);
+    assert!(
+        heads_before.contains_key("state.weight"),
+        "{:?}",
+        heads_before.keys()
+    );
+    assert!(
+        heads_before.contains_key("position.weight"),
+        "{:?}",
+        heads_before.keys()
+    );
 
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
@@ -83,11 +96,7 @@ fn training_writes_checkpoints_and_resumes() {
     );
     // The resumed run went on from the saved heads: a fresh initialisation would sit far from
     // them, two small steps do not.
-    let heads_after = candle_core::safetensors::load(
-        options.out.join("train_heads.safetensors"),
-        &candle_core::Device::Cpu,
-    )
-    .unwrap();
+    let heads_after = training_heads(&options.out);
     let moved: f32 = (&heads_after["state.weight"] - &heads_before["state.weight"])
         .unwrap()
         .abs()
@@ -96,7 +105,10 @@ fn training_writes_checkpoints_and_resumes() {
         .unwrap()
         .to_scalar()
         .unwrap();
-    assert!(moved > 0.0 && moved < 0.01, "the state head moved by {moved}");
+    assert!(
+        moved > 0.0 && moved < 0.01,
+        "the state head moved by {moved}"
+    );
 
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();

@@ -2,7 +2,7 @@
 //! with the current code, each verifier holds its variant's switches and was trained from the
 //! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
 //! verifiers score the policy's own candidates with finite scores that tell them apart. The
-//! policy decodes its action tokens in parallel and samples distinct actions.
+//! policy decodes its action tokens in parallel and samples distinct, finite candidates.
 
 use std::path::{Path, PathBuf};
 
@@ -58,7 +58,14 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
         .input(&frame.rgb, frame.width, frame.height, task.instruction())
         .unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    assert!(base.config().parallel_decoding);
     let candidates = base.sample(&input, 8, 1.0, &mut rng).unwrap();
+    assert_eq!(candidates.len(), 8);
+    assert!(candidates.iter().all(|a| a.0.iter().all(|v| v.is_finite())));
+    assert!(
+        candidates.windows(2).any(|w| w[0].0 != w[1].0),
+        "eight samples at temperature 1 are all alike: {candidates:?}"
+    );
     let obs = episode.observation("arm", &frame, 0);
     let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
     let policy_patches = tensor(&policy_dir, patch_embedding);
@@ -85,23 +92,4 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
             "{name} scores every candidate alike: {scores:?}"
         );
     }
-}
-
-#[test]
-fn the_shipped_policy_decodes_in_parallel_and_samples_distinct_actions() {
-    let policy = policy::load_checkpoint(&models().join("policy"), &Device::Cpu).unwrap();
-    assert!(policy.config().parallel_decoding);
-    let task = Task::Stack;
-    let frame = Episode::new(task, Variant::Nominal, 7, &EnvConfig::default()).render();
-    let input = policy
-        .input(&frame.rgb, frame.width, frame.height, task.instruction())
-        .unwrap();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let samples = policy.sample(&input, 8, 1.0, &mut rng).unwrap();
-    assert_eq!(samples.len(), 8);
-    assert!(samples.iter().all(|a| a.0.iter().all(|v| v.is_finite())));
-    assert!(
-        samples.windows(2).any(|w| w[0].0 != w[1].0),
-        "eight samples at temperature 1 are all alike: {samples:?}"
-    );
 }

@@ -48,7 +48,7 @@ use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
 use verispace_verifier::model::scene::Aggregation;
 use verispace_verifier::model::verispace::{ModelConfig, VeriSpace, TRAINED};
 
-use crate::collect::run_expert;
+use crate::collect::{run_expert, Dagger};
 use crate::progress::{bar, warmup_lr, RunningMeans};
 
 /// Seed of each task's first validation episode: far from the training seeds, which count up
@@ -91,8 +91,16 @@ impl ModelVariant {
     pub fn apply(self, cfg: &mut ModelConfig) {
         match self {
             ModelVariant::Verispace => {}
-            ModelVariant::NoDepth => cfg.use_depth = false,
-            ModelVariant::NoD3se => cfg.scene.d3se = false,
+            // The action point is embedded by D3SE's position encoding of depth: both
+            // ablations lose it with the rest of the 3D input.
+            ModelVariant::NoDepth => {
+                cfg.use_depth = false;
+                cfg.action_point = false;
+            }
+            ModelVariant::NoD3se => {
+                cfg.scene.d3se = false;
+                cfg.action_point = false;
+            }
             ModelVariant::Fps => cfg.scene.aggregation = Aggregation::Fps,
             ModelVariant::Voxel => cfg.scene.aggregation = Aggregation::Voxel,
             ModelVariant::NoSgar => cfg.reasoning = Reasoning::Off,
@@ -152,6 +160,13 @@ pub struct TrainOptions {
     /// Noise on the demonstrations' executed translation, metres (as `verispace collect`).
     #[arg(long, default_value_t = 0.005)]
     pub noise: f32,
+    /// Share of the replayed steps that execute the base policy's greedy action instead of the
+    /// expert's (as `verispace collect --dagger-share`), so that the verifier also learns the
+    /// states the policy drives the robot into. Every step keeps the expert's action as its
+    /// label, so a rollout the policy spoils still gives examples.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub dagger_share: f32,
     /// Optimiser steps in all (a resumed run counts the steps already done).
     #[arg(long, default_value_t = 1500)]
     pub steps: usize,
@@ -180,6 +195,16 @@ pub struct TrainOptions {
     /// Seed of the candidate sampling and of the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Let the reward head read the candidate's action tokens beside the score position (see
+    /// `ModelConfig::reward_reads_action`); without it the head is the paper's.
+    #[arg(long)]
+    #[serde(default)]
+    pub head_reads_action: bool,
+    /// Give each candidate the 3D point it sends the gripper to (see
+    /// `ModelConfig::action_point`); the `no-depth` and `no-d3se` variants never have it.
+    #[arg(long)]
+    #[serde(default)]
+    pub action_point: bool,
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -206,6 +231,12 @@ pub struct TrainReport {
     pub train_pair_accuracy: f32,
     /// Fraction of held-out pairs the served model orders correctly.
     pub val_pair_accuracy: f32,
+    /// Mean normalised RMSE to the expert of the held-out candidate the served model ranks
+    /// first, against a uniformly random candidate's and the nearest candidate's: what the
+    /// ranking is worth when one candidate is executed.
+    pub val_chosen_error: f32,
+    pub val_random_error: f32,
+    pub val_oracle_error: f32,
     pub data_seconds: f64,
     pub train_seconds: f64,
 }
@@ -220,6 +251,8 @@ struct TrainState {
 pub struct Example {
     pub observation: Observation,
     pub candidates: Vec<Action>,
+    /// Each candidate's normalised RMSE to the expert's action (its label).
+    pub errors: Vec<f32>,
     /// `(winner, loser)` indices into `candidates`.
     pub pairs: Vec<(u32, u32)>,
     /// SGAR steps 1 and 2 of the observation.
@@ -277,11 +310,12 @@ pub fn preference_pairs(errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
     pairs
 }
 
-/// The examples of one task's demonstrations from `seeds` (an episode the expert fails is not
-/// a demonstration and gives none); also returns the number of timesteps left out as all
-/// near-ties.
+/// The examples of one task's demonstrations from `seeds`; also returns the number of
+/// timesteps left out as all near-ties. An episode the expert fails on its own is not a
+/// demonstration and gives none; one that `dagger` takes part in keeps every step.
 pub fn build_examples(
     policy: &BasePolicy,
+    dagger: Option<&Dagger>,
     options: &TrainOptions,
     task: Task,
     seeds: impl Iterator<Item = u64>,
@@ -301,7 +335,7 @@ pub fn build_examples(
             task,
             seed,
             options.noise,
-            None,
+            dagger,
             &env,
             |episode, frame, expert| {
                 let at = t;
@@ -332,6 +366,7 @@ pub fn build_examples(
                     Ok(Some(Example {
                         observation: episode.observation("train", frame, 0),
                         candidates,
+                        errors,
                         pairs,
                         grounding: notes[0].grounding.clone(),
                         relations: notes[0].relations.clone(),
@@ -348,7 +383,7 @@ pub fn build_examples(
         if let Some(e) = failure {
             return Err(e.context(format!("{task} seed {seed}")));
         }
-        if counted {
+        if counted || dagger.is_some() {
             examples.extend(episode_examples);
             tied += episode_tied;
         } else {
@@ -360,8 +395,9 @@ pub fn build_examples(
 }
 
 /// The full model's configuration shaped like `policy`: its vision tower and decoder (with
-/// the tiny configuration's LoRA), the scene encoder in their widths, and the variant applied.
-pub fn model_config(policy: &BasePolicy, variant: ModelVariant) -> ModelConfig {
+/// the tiny configuration's LoRA), the scene encoder in their widths, the options' head and
+/// action point, and the variant applied.
+pub fn model_config(policy: &BasePolicy, options: &TrainOptions) -> ModelConfig {
     let p = policy.config();
     let mut cfg = ModelConfig::tiny(p.decoder.vocab_size);
     cfg.vision = p.vision.clone();
@@ -371,7 +407,9 @@ pub fn model_config(policy: &BasePolicy, variant: ModelVariant) -> ModelConfig {
     };
     cfg.scene.vision_width = cfg.vision.hidden_size;
     cfg.scene.decoder_width = cfg.decoder.hidden_size;
-    variant.apply(&mut cfg);
+    cfg.reward_reads_action = options.head_reads_action;
+    cfg.action_point = options.action_point;
+    options.variant.apply(&mut cfg);
     cfg
 }
 
@@ -423,17 +461,42 @@ pub fn ordered_share(scores: &[f32], pairs: &[(u32, u32)]) -> f32 {
     credit / pairs.len().max(1) as f32
 }
 
-/// The fraction of `examples`' pairs the model orders correctly (ties count half), through the
-/// serving path.
-pub fn pair_accuracy(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<f32> {
+/// What the served model's scores are worth on held-out examples.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Validation {
+    /// The fraction of the pairs ordered correctly, ties counting half.
+    pub pair_accuracy: f32,
+    /// Mean label (normalised RMSE to the expert) of the top-scored candidate.
+    pub chosen_error: f32,
+    /// Mean label of a uniformly random candidate.
+    pub random_error: f32,
+    /// Mean label of the best candidate.
+    pub oracle_error: f32,
+}
+
+/// Scores `examples` through the serving path (`encode_prefix` then `score`).
+pub fn validate(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<Validation> {
     let (mut right, mut all) = (0.0, 0usize);
+    let (mut chosen, mut random, mut oracle) = (0.0f64, 0.0f64, 0.0f64);
     for e in examples {
         let prefix = model.encode_prefix(&e.observation)?;
         let scores = model.score(&prefix, &e.candidates)?.scores;
         right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
         all += e.pairs.len();
+        let top = (0..scores.len())
+            .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+            .expect("an example has candidates");
+        chosen += e.errors[top] as f64;
+        random += e.errors.iter().map(|&x| x as f64).sum::<f64>() / e.errors.len() as f64;
+        oracle += e.errors.iter().copied().fold(f32::INFINITY, f32::min) as f64;
     }
-    Ok(right / all.max(1) as f32)
+    let n = examples.len().max(1) as f64;
+    Ok(Validation {
+        pair_accuracy: right / all.max(1) as f32,
+        chosen_error: (chosen / n) as f32,
+        random_error: (random / n) as f32,
+        oracle_error: (oracle / n) as f32,
+    })
 }
 
 /// Builds the data, trains (or resumes), and writes the checkpoint to `options.out`.
@@ -449,9 +512,25 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         ACTION_DIM - 1,
         options.label_dims
     );
+    anyhow::ensure!(
+        (0.0..=1.0).contains(&options.dagger_share),
+        "--dagger-share must be within 0..=1, got {}",
+        options.dagger_share
+    );
     let device = Device::Cpu;
-    let policy = policy::load_checkpoint(&options.policy, &device)
-        .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
+    let load_policy = || {
+        policy::load_checkpoint(&options.policy, &device)
+            .with_context(|| format!("loading the base policy from {}", options.policy.display()))
+    };
+    let policy = load_policy()?;
+    let dagger = if options.dagger_share > 0.0 {
+        Some(Dagger {
+            policy: load_policy()?,
+            share: options.dagger_share,
+        })
+    } else {
+        None
+    };
     let state_path = options.out.join("train_state.json");
     let resume_from = if options.resume && state_path.exists() {
         let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
@@ -470,6 +549,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     for &task in &options.tasks {
         let (e, t) = build_examples(
             &policy,
+            dagger.as_ref(),
             options,
             task,
             0..options.episodes as u64,
@@ -479,7 +559,15 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         train_set.extend(e);
         tied += t;
         let val_seeds = VAL_FIRST_SEED..VAL_FIRST_SEED + options.val_episodes as u64;
-        let (e, t) = build_examples(&policy, options, task, val_seeds, &mut rng, &data_bar)?;
+        let (e, t) = build_examples(
+            &policy,
+            dagger.as_ref(),
+            options,
+            task,
+            val_seeds,
+            &mut rng,
+            &data_bar,
+        )?;
         val_set.extend(e);
         tied += t;
     }
@@ -497,7 +585,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "preference data built"
     );
 
-    let cfg = model_config(&policy, options.variant);
+    let cfg = model_config(&policy, options);
     let stats = policy.config().action_stats.clone();
     let text = policy.text().clone();
     let (model, mut weights) = checkpoint::init(cfg, text.clone(), stats.clone(), &device)?;
@@ -539,7 +627,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     };
     let train_started = Instant::now();
     let mut recent = RunningMeans::<3>::default();
-    let mut val_accuracy = f32::NAN;
+    let mut val: Option<Validation> = None;
     for step in first_step..options.steps {
         opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
         let mut losses = Vec::with_capacity(options.batch);
@@ -570,26 +658,32 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         let n = options.batch as f32;
         recent.push([bt_sum / n, ce_sum / n, right / pairs.max(1) as f32]);
         let [bt, ce, acc] = recent.mean();
+        let val_accuracy = val.map_or(f32::NAN, |v| v.pair_accuracy);
         train_bar.set_message(format!(
             "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
         ));
         train_bar.inc(1);
         if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
-            val_accuracy = pair_accuracy(&model, &val_set)?;
+            let v = validate(&model, &val_set)?;
+            val = Some(v);
             save(step + 1)?;
             tracing::info!(
                 step = step + 1,
                 bt_loss = bt,
                 reasoning_loss = ce,
                 pair_accuracy = acc,
-                val_pair_accuracy = val_accuracy,
+                val_pair_accuracy = v.pair_accuracy,
+                val_chosen_error = v.chosen_error,
+                val_random_error = v.random_error,
+                val_oracle_error = v.oracle_error,
                 "checkpoint"
             );
         }
     }
-    if first_step >= options.steps {
-        val_accuracy = pair_accuracy(&model, &val_set)?;
-    }
+    let val = match val {
+        Some(v) => v,
+        None => validate(&model, &val_set)?,
+    };
     train_bar.finish();
     let [train_bt_loss, train_reasoning_loss, train_pair_accuracy] = recent.mean();
     Ok(TrainReport {
@@ -603,7 +697,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         train_bt_loss,
         train_reasoning_loss,
         train_pair_accuracy,
-        val_pair_accuracy: val_accuracy,
+        val_pair_accuracy: val.pair_accuracy,
+        val_chosen_error: val.chosen_error,
+        val_random_error: val.random_error,
+        val_oracle_error: val.oracle_error,
         data_seconds,
         train_seconds: train_started.elapsed().as_secs_f64(),
     })

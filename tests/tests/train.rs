@@ -33,6 +33,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         label_dims: vec![0, 1, 2, 5, 6],
         margin: 0.01,
         noise: 0.005,
+        dagger_share: 0.0,
         steps: 3,
         batch: 2,
         lr: 1e-3,
@@ -42,6 +43,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         reasoning_candidates: 2,
         checkpoint_every: 3,
         seed: 0,
+        head_reads_action: true,
+        action_point: true,
         resume: false,
         progress: false,
     };
@@ -54,6 +57,10 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert!(report.train_pairs > 0 && report.train_pairs <= 6 * report.train_timesteps);
     assert!(report.train_bt_loss.is_finite() && report.train_reasoning_loss > 0.0);
     assert!((0.0..=1.0).contains(&report.val_pair_accuracy));
+    // The nearest candidate is never farther than the chosen or an average one.
+    assert!(report.val_oracle_error.is_finite() && report.val_oracle_error >= 0.0);
+    assert!(report.val_oracle_error <= report.val_chosen_error);
+    assert!(report.val_oracle_error <= report.val_random_error);
     assert_eq!(state_step(&options.out), 3);
 
     // The verifier's frozen vision tower is the policy's.
@@ -76,6 +83,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
 
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Prompted);
+    assert!(model.config().reward_reads_action && model.config().action_point);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
     options.steps = 5;
     options.checkpoint_every = 5;
@@ -93,9 +101,24 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.resume = false;
     options.steps = 2;
     options.checkpoint_every = 2;
+    // Also with the paper's reward head and without the action point (the defaults).
+    options.head_reads_action = false;
+    options.action_point = false;
     let report = train(&options).unwrap();
     assert_eq!(report.train_reasoning_loss, 0.0);
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Off);
+    assert!(!model.config().reward_reads_action && !model.config().action_point);
+
+    // With the policy driving every step, the random policy spoils the rollout, yet every
+    // step still gives an example labelled by the expert.
+    options.variant = ModelVariant::NoSgar;
+    options.out = root.join("dagger");
+    options.dagger_share = 1.0;
+    let report = train(&options).unwrap();
+    assert!(report.train_timesteps > 0 && report.val_timesteps > 0);
+    options.dagger_share = 1.5;
+    let refused = train(&options).unwrap_err().to_string();
+    assert!(refused.contains("--dagger-share"), "{refused}");
     std::fs::remove_dir_all(&root).ok();
 }

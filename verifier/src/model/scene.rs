@@ -202,6 +202,15 @@ impl SceneEncoder {
         &self.cfg
     }
 
+    /// Points in the robot base frame (`[n, 3]`) embedded as the geometry tokens embed the
+    /// patches' points, `proj(MLP(gamma(P)))`, `[n, decoder_width]`; `None` without D3SE.
+    pub fn embed_points(&self, points: &Tensor) -> Result<Option<Tensor>> {
+        match (&self.pe, &self.geometry_projection) {
+            (Some(pe), Some(proj)) => Ok(Some(proj.forward(&pe.forward(points)?)?)),
+            _ => Ok(None),
+        }
+    }
+
     /// Encodes the scene. `vision` is `[N, vision_width]`, one token per patch of `patches`;
     /// without `patches` (the `no-depth` ablation) the visual tokens pass through unchanged.
     pub fn forward(&self, vision: &Tensor, patches: Option<&PatchPoints>) -> Result<SceneTokens> {

@@ -1,7 +1,9 @@
 //! The VeriSpace verifier assembled: CLIP patch tokens and the back-projected depth go
 //! through the 3D scene encoding, the prompt is laid out around the scene tokens and the
-//! candidate's action tokens, a Llama-style decoder reads it, and the reward head scores the
-//! hidden state at the final "The quality score of the robot action is" position.
+//! candidate's action tokens (which can also carry the 3D point the candidate sends the
+//! gripper to, [`ModelConfig::action_point`]), a Llama-style decoder reads it, and the reward
+//! head scores the hidden state at the final "The quality score of the robot action is"
+//! position (and optionally the action tokens', [`ModelConfig::reward_reads_action`]).
 //!
 //! Scoring is split the way serving needs it: [`VeriSpace::encode_prefix`] runs everything
 //! the candidates share (scene, instruction, and in the shared-reasoning layout the grounding
@@ -66,6 +68,23 @@ pub struct ModelConfig {
     /// decoder has them (checkpoints written before the encoder existed).
     #[serde(default)]
     pub action_value_frequencies: usize,
+    /// Whether the reward head reads, beside the score position's hidden state, the mean of
+    /// the candidate's seven action-token hidden states. The score position sits after a
+    /// prefix of hundreds of tokens, so at the start of training its attention gives the seven
+    /// action tokens a few percent of its weight, every candidate's score is nearly the same,
+    /// and the Bradley-Terry loss sits at ln 2 for hundreds of steps or for good. The action
+    /// positions carry the candidate in their residual stream and have attended to the whole
+    /// scene, so the head sees the candidate from the first step. `false` is the paper's
+    /// head.
+    #[serde(default)]
+    pub reward_reads_action: bool,
+    /// Whether each candidate's action tokens also carry the point its translation sends the
+    /// gripper to (the observed end-effector position plus `dx, dy, dz`, in the robot base
+    /// frame), embedded by the same `proj(MLP(gamma(P)))` as the scene's geometry tokens, so
+    /// that the decoder can compare where the candidate goes with where the scene's surfaces
+    /// are in one embedding space. Needs depth and D3SE, whose position encoding it shares.
+    #[serde(default)]
+    pub action_point: bool,
 }
 
 impl ModelConfig {
@@ -116,6 +135,8 @@ impl ModelConfig {
             layout: Layout::SharedReasoning,
             reasoning_budget: 48,
             action_value_frequencies: 6,
+            reward_reads_action: false,
+            action_point: false,
         }
     }
 
@@ -166,6 +187,8 @@ impl ModelConfig {
             layout: Layout::Paper,
             reasoning_budget: 256,
             action_value_frequencies: 6,
+            reward_reads_action: false,
+            action_point: false,
         }
     }
 
@@ -186,8 +209,18 @@ impl ModelConfig {
         if self.vision.image_size % self.vision.patch_size != 0 {
             return Err("vision.image_size must be a multiple of vision.patch_size".into());
         }
+        if self.action_point && !(self.use_depth && self.scene.d3se) {
+            return Err("action_point needs use_depth and scene.d3se (it embeds the point with D3SE's position encoding)".into());
+        }
         Ok(())
     }
+}
+
+/// What [`VeriSpace::run_shared`] computed.
+struct SharedRun {
+    reasoning: Option<Vec<String>>,
+    hidden: Tensor,
+    first_hidden: Tensor,
 }
 
 /// The candidate-independent state of one observation.
@@ -198,6 +231,8 @@ pub struct Prefix {
     instruction: String,
     /// Reasoning generated in the shared prefix (shared-reasoning layout, `generate` mode).
     pub reasoning: Option<String>,
+    /// The observed end-effector position, where the candidates' translations start.
+    ee_position: [f32; 3],
 }
 
 /// Scores and, in `generate` mode, each candidate's reasoning.
@@ -265,7 +300,7 @@ impl VeriSpace {
                 Some(vb.pp("adapters").pp("language_model")),
             )?,
             head: RewardHead::new(
-                cfg.decoder.hidden_size,
+                cfg.decoder.hidden_size * if cfg.reward_reads_action { 2 } else { 1 },
                 cfg.reward_hidden,
                 vb.pp("reward_head"),
             )?,
@@ -305,20 +340,33 @@ impl VeriSpace {
     }
 
     /// The candidates' action tokens embedded, `[k, 7, hidden]`: the decoder's embeddings of
-    /// their ids, plus the learned embedding of their values where the model has one.
-    fn candidate_embeds(&self, candidates: &[Action]) -> Result<Tensor> {
+    /// their ids, plus the learned embedding of their values where the model has one, plus
+    /// the embedding of the point each sends the gripper to from `ee_position` where the
+    /// configuration asks for it.
+    fn candidate_embeds(&self, candidates: &[Action], ee_position: [f32; 3]) -> Result<Tensor> {
+        let k = candidates.len();
         let tokens: Vec<[u32; ACTION_DIM]> =
             candidates.iter().map(|a| self.actions.encode(a)).collect();
         let ids = tokens.iter().flatten().copied().collect();
-        let embeds = self.decoder.embed(&Tensor::from_vec(
-            ids,
-            (candidates.len(), ACTION_DIM),
-            &self.device,
-        )?)?;
-        match &self.action_values {
-            Some(enc) => embeds + enc.forward(&self.actions, &tokens, &self.device)?,
-            None => Ok(embeds),
+        let mut embeds =
+            self.decoder
+                .embed(&Tensor::from_vec(ids, (k, ACTION_DIM), &self.device)?)?;
+        if let Some(enc) = &self.action_values {
+            embeds = (embeds + enc.forward(&self.actions, &tokens, &self.device)?)?;
         }
+        if self.cfg.action_point {
+            let targets: Vec<f32> = candidates
+                .iter()
+                .flat_map(|a| (0..3).map(move |d| ee_position[d] + a.0[d]))
+                .collect();
+            let points = Tensor::from_vec(targets, (k, 3), &self.device)?;
+            let point = self
+                .scene
+                .embed_points(&points)?
+                .expect("the configuration check requires D3SE for the action point");
+            embeds = embeds.broadcast_add(&point.unsqueeze(1)?)?;
+        }
+        Ok(embeds)
     }
 
     /// Geometry tokens then projected aggregated visual tokens, `[1, n, hidden]`.
@@ -388,21 +436,24 @@ impl VeriSpace {
             .collect()
     }
 
-    /// Runs `segments` (with no action in them) after `cache` for a batch of `batch`
-    /// identical sequences; returns the generated reasoning of a `Reasoning` segment and the
-    /// final output's last-position hidden state and logits.
+    /// Runs `segments` after `cache` for a batch of `batch` sequences (one per row of
+    /// `actions` where the segments hold the candidate's action, else identical); returns the
+    /// generated reasoning of a `Reasoning` segment, the final output's last-position hidden
+    /// state, and the hidden states of the first forward pass, which starts with
+    /// the action tokens when the segments do.
     fn run_shared(
         &self,
         segments: &[Segment],
         obs: Option<&Observation>,
         cache: &mut KvCache,
         actions: Option<&Tensor>,
-    ) -> Result<(Option<Vec<String>>, Tensor, Tensor)> {
+    ) -> Result<SharedRun> {
         let batch = actions.map(|a| a.dim(0)).transpose()?.unwrap_or(1);
         let mut pending: Vec<Tensor> = Vec::new();
         let mut reasoning = None;
         let mut last: Option<(Tensor, Tensor)> = None;
-        let flush =
+        let mut first_hidden: Option<Tensor> = None;
+        let mut flush =
             |pending: &mut Vec<Tensor>, cache: &mut KvCache| -> Result<Option<(Tensor, Tensor)>> {
                 if pending.is_empty() {
                     return Ok(None);
@@ -417,6 +468,7 @@ impl VeriSpace {
                     .expect("asked for logits")
                     .narrow(1, t - 1, 1)?
                     .squeeze(1)?;
+                first_hidden.get_or_insert(out.hidden);
                 Ok(Some((hidden, logits)))
             };
         for s in segments {
@@ -443,19 +495,35 @@ impl VeriSpace {
         if let Some(l) = flush(&mut pending, cache)? {
             last = Some(l);
         }
-        let (hidden, logits) = last.expect("segments are not empty");
-        Ok((reasoning, hidden, logits))
+        let (hidden, _) = last.expect("segments are not empty");
+        Ok(SharedRun {
+            reasoning,
+            hidden,
+            first_hidden: first_hidden.expect("segments are not empty"),
+        })
+    }
+
+    /// The reward head's input: the score position's hidden state (`[k, hidden]`) and, where
+    /// the configuration says so, the mean hidden state of the action tokens that open
+    /// `candidate_hidden` (`[k, t, hidden]`, the candidate segment's first forward pass).
+    fn head_input(&self, last: &Tensor, candidate_hidden: &Tensor) -> Result<Tensor> {
+        if !self.cfg.reward_reads_action {
+            return Ok(last.clone());
+        }
+        let action = candidate_hidden.narrow(1, 0, ACTION_DIM)?.mean(1)?;
+        Tensor::cat(&[last, &action], 1)
     }
 
     /// Everything the candidates share, computed once.
     pub fn encode_prefix(&self, obs: &Observation) -> Result<Prefix> {
         let p = prompt::build(&obs.instruction, self.cfg.reasoning, self.cfg.layout);
         let mut cache = self.decoder.new_cache();
-        let (reasoning, _, _) = self.run_shared(&p.prefix, Some(obs), &mut cache, None)?;
+        let run = self.run_shared(&p.prefix, Some(obs), &mut cache, None)?;
         Ok(Prefix {
             cache,
             instruction: obs.instruction.clone(),
-            reasoning: reasoning.and_then(|r| r.into_iter().next()),
+            reasoning: run.reasoning.and_then(|r| r.into_iter().next()),
+            ee_position: obs.state.ee_position,
         })
     }
 
@@ -463,12 +531,14 @@ impl VeriSpace {
     pub fn score(&self, prefix: &Prefix, candidates: &[Action]) -> Result<ModelScores> {
         let k = candidates.len();
         let p = prompt::build(&prefix.instruction, self.cfg.reasoning, self.cfg.layout);
-        let actions = self.candidate_embeds(candidates)?;
+        let actions = self.candidate_embeds(candidates, prefix.ee_position)?;
         let mut cache = prefix.cache.expand(k)?;
-        let (reasoning, hidden, _) =
-            self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
-        let scores = self.head.forward(&hidden)?.to_vec1::<f32>()?;
-        let reasoning = match (&prefix.reasoning, reasoning) {
+        let run = self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
+        let scores = self
+            .head
+            .forward(&self.head_input(&run.hidden, &run.first_hidden)?)?
+            .to_vec1::<f32>()?;
+        let reasoning = match (&prefix.reasoning, run.reasoning) {
             (Some(shared), Some(own)) => {
                 Some(own.into_iter().map(|r| format!("{shared}\n{r}")).collect())
             }
@@ -533,15 +603,14 @@ impl VeriSpace {
             )?);
         }
         let mut cache = cache.expand(k)?;
-        let actions = self.candidate_embeds(candidates)?;
+        let actions = self.candidate_embeds(candidates, obs.state.ee_position)?;
         let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
         let out = self
             .decoder
             .forward(&cand, &mut cache, reasoning.is_some(), Mode::Training)?;
         let t = out.hidden.dim(1)?;
-        let scores = self
-            .head
-            .forward(&out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?)?;
+        let last = out.hidden.narrow(1, t - 1, 1)?.squeeze(1)?;
+        let scores = self.head.forward(&self.head_input(&last, &out.hidden)?)?;
         if let Some(r) = reasoning.filter(|r| !r.per_candidate.is_empty()) {
             let rows: Vec<u32> = r.per_candidate.iter().map(|(i, _)| *i as u32).collect();
             let index = Tensor::from_vec(rows.clone(), rows.len(), &self.device)?;
@@ -911,12 +980,17 @@ pub(crate) mod tests {
         let variants: Vec<(&str, Box<dyn Fn(&mut ModelConfig)>)> = vec![
             ("no-depth", Box::new(|c| c.use_depth = false)),
             ("no-d3se", Box::new(|c| c.scene.d3se = false)),
+            ("action-point", Box::new(|c| c.action_point = true)),
             ("fps", Box::new(|c| c.scene.aggregation = Aggregation::Fps)),
             (
                 "voxel",
                 Box::new(|c| c.scene.aggregation = Aggregation::Voxel),
             ),
             ("reasoning-off", Box::new(|c| c.reasoning = Reasoning::Off)),
+            (
+                "head-reads-action",
+                Box::new(|c| c.reward_reads_action = true),
+            ),
             (
                 "reasoning-generate",
                 Box::new(|c| c.reasoning = Reasoning::Generate),
@@ -939,6 +1013,46 @@ pub(crate) mod tests {
                 .unwrap();
             assert!(s.scores.iter().all(|v| v.is_finite()), "{name}");
         }
+    }
+
+    #[test]
+    fn the_action_point_starts_from_the_observed_end_effector() {
+        let c = candidates(3);
+        let moved = |model: &VeriSpace| {
+            let mut obs = observation(64, 64);
+            let here = model
+                .score(&model.encode_prefix(&obs).unwrap(), &c)
+                .unwrap();
+            obs.state.ee_position[0] += 0.05;
+            let there = model
+                .score(&model.encode_prefix(&obs).unwrap(), &c)
+                .unwrap();
+            here.scores
+                .iter()
+                .zip(&there.scores)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max)
+        };
+        let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        // Without the action point nothing reads the robot state.
+        assert!(!plain.config().action_point);
+        assert_eq!(moved(&plain), 0.0);
+        let text = super::super::text::build_tiny_tokenizer(300).unwrap();
+        let mut cfg = plain.config().clone();
+        cfg.action_point = true;
+        let vm = VarMap::new();
+        let model = VeriSpace::new(
+            cfg.clone(),
+            text,
+            stats(),
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        assert!(moved(&model) > 1e-6, "the scores read where the gripper is");
+        // It is embedded by D3SE's position encoding, so it needs depth and D3SE.
+        cfg.action_point = true;
+        cfg.scene.d3se = false;
+        assert!(cfg.check().unwrap_err().contains("action_point"));
     }
 
     #[test]

@@ -4,7 +4,8 @@
 //! action, a uniformly random candidate (the mean over all of them), and the oracle (the one
 //! nearest the scripted expert's action), by the distance `verispace train` labels with and by
 //! the two things that decide a grasp: the gripper command (wrong, and of that, closed where
-//! the expert keeps it open) and the translation error.
+//! the expert keeps it open) and the translation error. For the verifier's early closes with
+//! nothing held it also prints how far the end effector is from the source object.
 //! `cargo run --release -p verispace-cli --example selection_quality -- POLICY VERIFIER K TAU EPISODES`.
 
 use rand::SeedableRng;
@@ -70,6 +71,9 @@ fn main() -> anyhow::Result<()> {
         let (mut successes, mut steps) = (0, 0usize);
         let mut tallies = [Tally::default(); 4];
         let mut oracle_rank_sum = 0usize;
+        // Where the verifier's choice closes the gripper against the expert with nothing
+        // held: the end effector's offset from the source object, (xy, height) in cm.
+        let mut early_closes: Vec<(f32, f32)> = Vec::new();
         for seed in EVAL_FIRST_SEED..EVAL_FIRST_SEED + episodes {
             let mut ep = Episode::new(task, Variant::Nominal, seed, &EnvConfig::default());
             let mut step = 0u64;
@@ -91,6 +95,16 @@ fn main() -> anyhow::Result<()> {
                         .expect("k >= 1")
                 };
                 let chosen = argmax(&scores, 1.0);
+                let privileged = ep.privileged();
+                if candidates[chosen].0[GRIPPER] <= 0.5
+                    && e.0[GRIPPER] > 0.5
+                    && privileged.held.is_none()
+                {
+                    let ee = ep.robot_state().ee_position;
+                    let source = privileged.poses[0];
+                    let xy = ((ee[0] - source[0]).powi(2) + (ee[1] - source[1]).powi(2)).sqrt();
+                    early_closes.push((100.0 * xy, 100.0 * (ee[2] - source[2])));
+                }
                 let best = argmax(&distances, -1.0);
                 // How many candidates the oracle would rank above the verifier's choice.
                 oracle_rank_sum += distances.iter().filter(|&&d| d < distances[chosen]).count();
@@ -107,6 +121,18 @@ fn main() -> anyhow::Result<()> {
             successes += ep.success() as usize;
         }
         let n = steps.max(1) as f64;
+        let median = |mut v: Vec<f32>| {
+            v.sort_by(f32::total_cmp);
+            v.get(v.len() / 2).copied().unwrap_or(f32::NAN)
+        };
+        println!(
+            "{:8} the verifier closes early with nothing held at {} steps: median offset from the source {:.1} cm in xy, {:.1} cm in height; {} of them within 2 cm in xy",
+            task.slug(),
+            early_closes.len(),
+            median(early_closes.iter().map(|c| c.0).collect()),
+            median(early_closes.iter().map(|c| c.1).collect()),
+            early_closes.iter().filter(|c| c.0 < 2.0).count()
+        );
         println!(
             "{:8} {:>5}/{:<3} {:>5} | {} | oracle rank of the choice {:.2}",
             task.slug(),

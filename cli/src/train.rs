@@ -9,6 +9,8 @@
 //! every pair of the `C(N, 2)` whose RMSEs differ by at least `margin` becomes a preference,
 //! the lower RMSE winning ([`preference_pairs`]); near-ties are dropped, as in RoboMonkey. The
 //! SGAR annotations of the step and of each candidate come from `verispace_sim::annotate`.
+//! With `--dagger-share` the replay executes the base policy's greedy action on a share of the
+//! steps, so the examples also cover the states the policy drives into.
 //!
 //! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
 //! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the

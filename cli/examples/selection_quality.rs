@@ -45,6 +45,10 @@ impl Tally {
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        args.len() == 6,
+        "usage: selection_quality POLICY VERIFIER K TAU EPISODES"
+    );
     let device = candle_core::Device::Cpu;
     let policy = verispace_nn::policy::load_checkpoint(std::path::Path::new(&args[1]), &device)?;
     let verifier =

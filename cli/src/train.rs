@@ -98,10 +98,12 @@ impl ModelVariant {
             ModelVariant::NoDepth => {
                 cfg.use_depth = false;
                 cfg.action_point = false;
+                cfg.scene.sub_points = 1;
             }
             ModelVariant::NoD3se => {
                 cfg.scene.d3se = false;
                 cfg.action_point = false;
+                cfg.scene.sub_points = 1;
             }
             ModelVariant::Fps => cfg.scene.aggregation = Aggregation::Fps,
             ModelVariant::Voxel => cfg.scene.aggregation = Aggregation::Voxel,
@@ -207,6 +209,15 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default)]
     pub action_point: bool,
+    /// Points per patch side in the 3D position encoding (see `SceneConfig::sub_points`); 1
+    /// is the paper's one point per patch. The `no-depth` and `no-d3se` variants ignore it.
+    #[arg(long, default_value_t = 1)]
+    #[serde(default = "one")]
+    pub sub_points: usize,
+    /// Give each candidate the observed gripper opening (see `ModelConfig::gripper_state`).
+    #[arg(long)]
+    #[serde(default)]
+    pub gripper_state: bool,
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -214,6 +225,10 @@ pub struct TrainOptions {
     #[arg(skip = true)]
     #[serde(skip)]
     pub progress: bool,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// What training measured.
@@ -411,6 +426,8 @@ pub fn model_config(policy: &BasePolicy, options: &TrainOptions) -> ModelConfig 
     cfg.scene.decoder_width = cfg.decoder.hidden_size;
     cfg.reward_reads_action = options.head_reads_action;
     cfg.action_point = options.action_point;
+    cfg.scene.sub_points = options.sub_points;
+    cfg.gripper_state = options.gripper_state;
     options.variant.apply(&mut cfg);
     cfg
 }
@@ -518,6 +535,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         (0.0..=1.0).contains(&options.dagger_share),
         "--dagger-share must be within 0..=1, got {}",
         options.dagger_share
+    );
+    anyhow::ensure!(
+        (1..=8).contains(&options.sub_points),
+        "--sub-points must be within 1..=8 (points per patch side), got {}",
+        options.sub_points
     );
     let device = Device::Cpu;
     let load_policy = || {

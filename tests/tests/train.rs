@@ -45,6 +45,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         seed: 0,
         head_reads_action: true,
         action_point: true,
+        sub_points: 2,
+        gripper_state: true,
         resume: false,
         progress: false,
     };
@@ -84,6 +86,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Prompted);
     assert!(model.config().reward_reads_action && model.config().action_point);
+    assert_eq!(model.config().scene.sub_points, 2);
+    assert!(model.config().gripper_state);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
     options.steps = 5;
     options.checkpoint_every = 5;
@@ -104,11 +108,15 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     // Also with the paper's reward head and without the action point (the defaults).
     options.head_reads_action = false;
     options.action_point = false;
+    options.sub_points = 1;
+    options.gripper_state = false;
     let report = train(&options).unwrap();
     assert_eq!(report.train_reasoning_loss, 0.0);
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Off);
     assert!(!model.config().reward_reads_action && !model.config().action_point);
+    assert_eq!(model.config().scene.sub_points, 1);
+    assert!(!model.config().gripper_state);
 
     // With the policy driving every step, the random policy spoils the rollout, yet every
     // step still gives an example labelled by the expert.

@@ -55,6 +55,17 @@ pub struct SceneConfig {
     /// The 3D position encoding (`P'`, geometry tokens, `X + P'`); off is the `no-d3se`
     /// ablation. Aggregation still uses the 3D points.
     pub d3se: bool,
+    /// Points per patch side for the position encoding: with `s > 1` a patch's `P'` is the
+    /// mean of `MLP(gamma(p))` over the median points of its `s x s` sub-cells, so that a
+    /// patch half covered by an object says so; `1` (the paper's) encodes the patch's one
+    /// median point. A patch spans about 8 cm of the table in the tiny configuration, wider
+    /// than the objects it has to grasp. Aggregation always uses the patches' own points.
+    #[serde(default = "one")]
+    pub sub_points: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// `gamma(P)`: the coordinates themselves, then `sin` and `cos` of each coordinate times
@@ -213,7 +224,14 @@ impl SceneEncoder {
 
     /// Encodes the scene. `vision` is `[N, vision_width]`, one token per patch of `patches`;
     /// without `patches` (the `no-depth` ablation) the visual tokens pass through unchanged.
-    pub fn forward(&self, vision: &Tensor, patches: Option<&PatchPoints>) -> Result<SceneTokens> {
+    /// With `sub_points = s > 1`, `sub_patches` is the same scene's point grid `s` times finer
+    /// on each side (see [`SceneConfig::sub_points`]).
+    pub fn forward(
+        &self,
+        vision: &Tensor,
+        patches: Option<&PatchPoints>,
+        sub_patches: Option<&PatchPoints>,
+    ) -> Result<SceneTokens> {
         let Some(patches) = patches else {
             return Ok(SceneTokens {
                 geometry: None,
@@ -226,14 +244,17 @@ impl SceneEncoder {
         let mut x_vis = vision.clone();
         let mut geometry = None;
         if let (Some(pe), Some(proj)) = (&self.pe, &self.geometry_projection) {
-            let flat: Vec<f32> = patches.points.iter().flatten().copied().collect();
-            let points = Tensor::from_vec(flat, (n, 3), dev)?;
-            let valid: Vec<f32> = patches.valid.iter().map(|v| *v as u8 as f32).collect();
-            // Patches without depth get no geometry embedding rather than that of a point
-            // at the base origin.
-            let p_prime =
-                pe.forward(&points)?
-                    .broadcast_mul(&Tensor::from_vec(valid, (n, 1), dev)?)?;
+            let p_prime = match self.cfg.sub_points {
+                0 | 1 => masked_encoding(pe, patches, dev)?,
+                s => {
+                    let fine = sub_patches.ok_or_else(|| {
+                        candle_core::Error::Msg(format!(
+                            "sub_points {s} needs the {s}x finer point grid"
+                        ))
+                    })?;
+                    sub_patch_encoding(pe, patches, fine, s, dev)?
+                }
+            };
             x_vis = x_vis.add(&p_prime)?;
             geometry = Some(proj.forward(&p_prime)?);
         }
@@ -256,6 +277,62 @@ impl SceneEncoder {
         };
         Ok(SceneTokens { geometry, visual })
     }
+}
+
+/// `MLP(gamma(p))` of each point of `points`, `[n, vision_width]`. Points without depth get
+/// no geometry embedding (zeros) rather than that of a point at the base origin.
+fn masked_encoding(
+    pe: &PositionEncoding,
+    points: &PatchPoints,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let n = points.points.len();
+    let flat: Vec<f32> = points.points.iter().flatten().copied().collect();
+    let valid: Vec<f32> = points.valid.iter().map(|v| *v as u8 as f32).collect();
+    pe.forward(&Tensor::from_vec(flat, (n, 3), dev)?)?
+        .broadcast_mul(&Tensor::from_vec(valid, (n, 1), dev)?)
+}
+
+/// Each patch's mean of `MLP(gamma(p))` over its valid sub-cell points; zeros for a patch
+/// without any. `fine` is the grid `s` times finer than `patches` on each side.
+fn sub_patch_encoding(
+    pe: &PositionEncoding,
+    patches: &PatchPoints,
+    fine: &PatchPoints,
+    s: usize,
+    dev: &candle_core::Device,
+) -> Result<Tensor> {
+    let (gw, gh) = (patches.grid_w, patches.grid_h);
+    if fine.grid_w != gw * s || fine.grid_h != gh * s {
+        candle_core::bail!(
+            "a {}x{} sub-point grid for {gw}x{gh} patches and sub_points {s}",
+            fine.grid_w,
+            fine.grid_h
+        );
+    }
+    let encoded = masked_encoding(pe, fine, dev)?;
+    // Gather the sub-cells patch by patch, then average over the valid ones.
+    let mut order = Vec::with_capacity(fine.points.len());
+    let mut counts = Vec::with_capacity(gw * gh);
+    for i in 0..gh {
+        for j in 0..gw {
+            let mut count = 0u32;
+            for a in 0..s {
+                for b in 0..s {
+                    let idx = (i * s + a) * fine.grid_w + j * s + b;
+                    order.push(idx as u32);
+                    count += fine.valid[idx] as u32;
+                }
+            }
+            counts.push(1.0 / count.max(1) as f32);
+        }
+    }
+    let n = gw * gh;
+    encoded
+        .index_select(&Tensor::from_vec(order, n * s * s, dev)?, 0)?
+        .reshape((n, s * s, ()))?
+        .sum(1)?
+        .broadcast_mul(&Tensor::from_vec(counts, (n, 1), dev)?)
 }
 
 /// FPS seeds over the valid patch points; a scene without any valid depth falls back to
@@ -309,6 +386,7 @@ mod tests {
             voxel_m: 0.1,
             aggregation,
             d3se,
+            sub_points: 1,
         }
     }
 
@@ -371,7 +449,7 @@ mod tests {
                 VarBuilder::from_varmap(&vm, DType::F32, &dev),
             )
             .unwrap();
-            let t = enc.forward(&x, Some(&p)).unwrap();
+            let t = enc.forward(&x, Some(&p), None).unwrap();
             let rows = t.visual.dim(0).unwrap();
             if let Some(r) = expect_rows {
                 assert_eq!(rows, r, "{agg:?}");
@@ -397,7 +475,7 @@ mod tests {
             VarBuilder::from_varmap(&vm, DType::F32, &dev),
         )
         .unwrap();
-        let t = enc.forward(&x, None).unwrap();
+        let t = enc.forward(&x, None, None).unwrap();
         assert_eq!(t.visual.dims(), &[36, 16]);
         assert!(t.geometry.is_none());
     }
@@ -415,7 +493,7 @@ mod tests {
                 VarBuilder::from_varmap(&vm, DType::F32, &dev),
             )
             .unwrap();
-            let t = enc.forward(&vision(&dev), Some(&p)).unwrap();
+            let t = enc.forward(&vision(&dev), Some(&p), None).unwrap();
             assert!(
                 t.visual
                     .flatten_all()
@@ -438,7 +516,7 @@ mod tests {
             VarBuilder::from_varmap(&vm, DType::F32, &dev),
         )
         .unwrap();
-        let t = enc.forward(&vision(&dev), Some(&patches())).unwrap();
+        let t = enc.forward(&vision(&dev), Some(&patches()), None).unwrap();
         let loss = (t.visual.sqr().unwrap().sum_all().unwrap()
             + t.geometry.unwrap().sqr().unwrap().sum_all().unwrap())
         .unwrap();
@@ -460,6 +538,97 @@ mod tests {
                 .unwrap();
             assert!(norm > 0.0 && norm.is_finite(), "{name}: |grad|^2 = {norm}");
         }
+    }
+
+    /// `patches` on a grid `s` times finer: every sub-cell repeats its patch's point.
+    fn refined(p: &PatchPoints, s: usize) -> PatchPoints {
+        let (w, h) = (p.grid_w * s, p.grid_h * s);
+        let mut points = Vec::with_capacity(w * h);
+        let mut valid = Vec::with_capacity(w * h);
+        for r in 0..h {
+            for c in 0..w {
+                let i = (r / s) * p.grid_w + c / s;
+                points.push(p.points[i]);
+                valid.push(p.valid[i]);
+            }
+        }
+        PatchPoints {
+            grid_w: w,
+            grid_h: h,
+            points,
+            valid,
+        }
+    }
+
+    #[test]
+    fn sub_points_average_the_encoding_of_each_patchs_sub_cells() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+        let coarse = SceneEncoder::new(cfg(Aggregation::Gla, true), vb.clone()).unwrap();
+        let fine_cfg = SceneConfig {
+            sub_points: 2,
+            ..cfg(Aggregation::Gla, true)
+        };
+        // The same VarMap: both encoders share their weights.
+        let fine = SceneEncoder::new(fine_cfg, vb).unwrap();
+        let x = vision(&dev);
+        let geometry = |enc: &SceneEncoder, p: &PatchPoints, sub: Option<&PatchPoints>| {
+            enc.forward(&x, Some(p), sub)
+                .unwrap()
+                .geometry
+                .unwrap()
+                .to_vec2::<f32>()
+                .unwrap()
+        };
+        let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(u, v)| (u - v).abs() < 1e-4);
+        let p = patches();
+        let want = geometry(&coarse, &p, None);
+
+        // Sub-cells that repeat their patch's point, one of them without depth: the mean over
+        // the valid ones is the patch's own encoding.
+        let mut sub = refined(&p, 2);
+        sub.valid[0] = false;
+        sub.points[0] = [0.0; 3];
+        let got = geometry(&fine, &p, Some(&sub));
+        for (g, w) in got.iter().zip(&want) {
+            assert!(close(g, w));
+        }
+
+        // A patch whose sub-cells hold two different points gets the mean of their
+        // encodings (the projection is affine, so the mean of the two geometry tokens).
+        let (q1, q2) = ([0.4f32, 0.0, 0.0], [0.4f32, 0.0, 0.12]);
+        let (row, col) = (1usize, 1usize);
+        let patch = row * p.grid_w + col;
+        let mut sub = refined(&p, 2);
+        for (a, b, q) in [(0, 0, q1), (0, 1, q1), (1, 0, q2), (1, 1, q2)] {
+            sub.points[(row * 2 + a) * sub.grid_w + col * 2 + b] = q;
+        }
+        let got = geometry(&fine, &p, Some(&sub));
+        let with = |q: [f32; 3]| {
+            let mut one = p.clone();
+            one.points[patch] = q;
+            geometry(&coarse, &one, None)[patch].clone()
+        };
+        let mean: Vec<f32> = with(q1)
+            .iter()
+            .zip(&with(q2))
+            .map(|(a, b)| (a + b) / 2.0)
+            .collect();
+        assert!(close(&got[patch], &mean));
+        assert!(
+            !close(&got[patch], &want[patch]),
+            "the sub-cells changed nothing"
+        );
+        for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+            if i != patch {
+                assert!(close(g, w), "patch {i} changed");
+            }
+        }
+
+        // A grid of the wrong size is an error, not a silent misreading.
+        assert!(fine.forward(&x, Some(&p), Some(&refined(&p, 3))).is_err());
+        assert!(fine.forward(&x, Some(&p), None).is_err());
     }
 
     #[test]

@@ -1,7 +1,8 @@
 //! The VeriSpace verifier assembled: CLIP patch tokens and the back-projected depth go
 //! through the 3D scene encoding, the prompt is laid out around the scene tokens and the
 //! candidate's action tokens (which can also carry the 3D point the candidate sends the
-//! gripper to, [`ModelConfig::action_point`]), a Llama-style decoder reads it, and the reward
+//! gripper to, [`ModelConfig::action_point`], and the observed gripper opening,
+//! [`ModelConfig::gripper_state`]), a Llama-style decoder reads it, and the reward
 //! head scores the hidden state at the final "The quality score of the robot action is"
 //! position (and optionally the action tokens', [`ModelConfig::reward_reads_action`]).
 //!
@@ -13,13 +14,14 @@
 //! Weight names follow llava-hf: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
 //! `language_model.*`; VeriSpace's own modules live under `scene.*` and `reward_head.*`, and
 //! LoRA adapters under `adapters.language_model.*`; the learned embedding of the candidates'
-//! action values ([`super::action`]) under `action_values.*`.
+//! action values ([`super::action`]) under `action_values.*`, and that of the gripper
+//! opening under `robot_state.*`.
 
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 use verispace_common::action::ACTION_DIM;
-use verispace_common::{Action, Observation};
+use verispace_common::{Action, Observation, RobotState};
 use verispace_nn::action_tokenizer::{ActionStats, ActionTokenizer};
 use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache, Mode};
 use verispace_nn::lora::LoraConfig;
@@ -34,14 +36,15 @@ use super::scene::{Aggregation, SceneConfig, SceneEncoder};
 use super::text::TextTokenizer;
 
 /// Prefixes of the weights that fine-tuning updates: the 3D modules, the projector, the LoRA
-/// adapters, the reward head and the action-value embedding. The vision tower and the
-/// decoder's own weights stay frozen.
-pub const TRAINED: [&str; 5] = [
+/// adapters, the reward head, the action-value embedding and the gripper-state embedding.
+/// The vision tower and the decoder's own weights stay frozen.
+pub const TRAINED: [&str; 6] = [
     "scene.",
     "multi_modal_projector.",
     "adapters.",
     "reward_head.",
     "action_values.",
+    "robot_state.",
 ];
 
 /// Everything that fixes the model's shape and behaviour; stored with every checkpoint.
@@ -85,6 +88,12 @@ pub struct ModelConfig {
     /// are in one embedding space. Needs depth and D3SE, whose position encoding it shares.
     #[serde(default)]
     pub action_point: bool,
+    /// Whether each candidate's action tokens also carry the observed gripper opening (a
+    /// learned linear embedding of it), so that a close command can be judged against whether
+    /// the gripper already holds something: while carrying, the expert's gripper stays closed,
+    /// so without the state "closed is good" is what most training steps teach.
+    #[serde(default)]
+    pub gripper_state: bool,
 }
 
 impl ModelConfig {
@@ -121,6 +130,7 @@ impl ModelConfig {
             voxel_m: 0.05,
             aggregation: Aggregation::Gla,
             d3se: true,
+            sub_points: 1,
         };
         ModelConfig {
             name: "tiny".into(),
@@ -137,6 +147,7 @@ impl ModelConfig {
             action_value_frequencies: 6,
             reward_reads_action: false,
             action_point: false,
+            gripper_state: false,
         }
     }
 
@@ -173,6 +184,7 @@ impl ModelConfig {
             voxel_m: 0.03,
             aggregation: Aggregation::Gla,
             d3se: true,
+            sub_points: 1,
         };
         ModelConfig {
             name: "llava-1.5-7b".into(),
@@ -189,6 +201,7 @@ impl ModelConfig {
             action_value_frequencies: 6,
             reward_reads_action: false,
             action_point: false,
+            gripper_state: false,
         }
     }
 
@@ -208,6 +221,9 @@ impl ModelConfig {
         }
         if self.vision.image_size % self.vision.patch_size != 0 {
             return Err("vision.image_size must be a multiple of vision.patch_size".into());
+        }
+        if self.scene.sub_points == 0 {
+            return Err("scene.sub_points must be at least 1 (1 is one point per patch)".into());
         }
         if self.action_point && !(self.use_depth && self.scene.d3se) {
             return Err("action_point needs use_depth and scene.d3se (it embeds the point with D3SE's position encoding)".into());
@@ -231,8 +247,9 @@ pub struct Prefix {
     instruction: String,
     /// Reasoning generated in the shared prefix (shared-reasoning layout, `generate` mode).
     pub reasoning: Option<String>,
-    /// The observed end-effector position, where the candidates' translations start.
-    ee_position: [f32; 3],
+    /// The observed robot state: the end effector's position, where the candidates'
+    /// translations start, and the gripper opening.
+    state: RobotState,
 }
 
 /// Scores and, in `generate` mode, each candidate's reasoning.
@@ -259,6 +276,7 @@ pub struct VeriSpace {
     decoder: Decoder,
     head: RewardHead,
     action_values: Option<ActionValueEncoder>,
+    gripper_state: Option<candle_nn::Linear>,
     text: TextTokenizer,
     actions: ActionTokenizer,
     device: Device,
@@ -313,6 +331,12 @@ impl VeriSpace {
                     )
                 })
                 .transpose()?,
+            gripper_state: cfg
+                .gripper_state
+                .then(|| {
+                    candle_nn::linear(1, cfg.decoder.hidden_size, vb.pp("robot_state.gripper"))
+                })
+                .transpose()?,
             text,
             actions,
             device,
@@ -341,9 +365,10 @@ impl VeriSpace {
 
     /// The candidates' action tokens embedded, `[k, 7, hidden]`: the decoder's embeddings of
     /// their ids, plus the learned embedding of their values where the model has one, plus
-    /// the embedding of the point each sends the gripper to from `ee_position` where the
-    /// configuration asks for it.
-    fn candidate_embeds(&self, candidates: &[Action], ee_position: [f32; 3]) -> Result<Tensor> {
+    /// the embedding of the point each sends the gripper to from the observed end-effector
+    /// position and of the observed gripper opening where the configuration asks for them.
+    fn candidate_embeds(&self, candidates: &[Action], state: &RobotState) -> Result<Tensor> {
+        let ee_position = state.ee_position;
         let k = candidates.len();
         let tokens: Vec<[u32; ACTION_DIM]> =
             candidates.iter().map(|a| self.actions.encode(a)).collect();
@@ -365,6 +390,10 @@ impl VeriSpace {
                 .embed_points(&points)?
                 .expect("the configuration check requires D3SE for the action point");
             embeds = embeds.broadcast_add(&point.unsqueeze(1)?)?;
+        }
+        if let Some(gripper) = &self.gripper_state {
+            let opening = Tensor::from_vec(vec![state.gripper], (1, 1), &self.device)?;
+            embeds = embeds.broadcast_add(&gripper.forward(&opening)?.unsqueeze(0)?)?;
         }
         Ok(embeds)
     }
@@ -392,11 +421,22 @@ impl VeriSpace {
                 &cam.extrinsics,
                 range,
             );
-            Some(patch_points(&map, grid, grid))
+            let s = self.cfg.scene.sub_points.max(1);
+            if w < grid * s || h < grid * s {
+                candle_core::bail!(
+                    "a {w}x{h} image is smaller than the {0}x{0} sub-point grid",
+                    grid * s
+                );
+            }
+            let sub = (s > 1).then(|| patch_points(&map, grid * s, grid * s));
+            Some((patch_points(&map, grid, grid), sub))
         } else {
             None
         };
-        let scene = self.scene.forward(&tokens, patches.as_ref())?;
+        let scene = match &patches {
+            Some((patches, sub)) => self.scene.forward(&tokens, Some(patches), sub.as_ref())?,
+            None => self.scene.forward(&tokens, None, None)?,
+        };
         let visual = self.projector.forward(&scene.visual)?;
         let all = match scene.geometry {
             Some(g) => Tensor::cat(&[g, visual], 0)?,
@@ -523,7 +563,7 @@ impl VeriSpace {
             cache,
             instruction: obs.instruction.clone(),
             reasoning: run.reasoning.and_then(|r| r.into_iter().next()),
-            ee_position: obs.state.ee_position,
+            state: obs.state,
         })
     }
 
@@ -531,7 +571,7 @@ impl VeriSpace {
     pub fn score(&self, prefix: &Prefix, candidates: &[Action]) -> Result<ModelScores> {
         let k = candidates.len();
         let p = prompt::build(&prefix.instruction, self.cfg.reasoning, self.cfg.layout);
-        let actions = self.candidate_embeds(candidates, prefix.ee_position)?;
+        let actions = self.candidate_embeds(candidates, &prefix.state)?;
         let mut cache = prefix.cache.expand(k)?;
         let run = self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
         let scores = self
@@ -603,7 +643,7 @@ impl VeriSpace {
             )?);
         }
         let mut cache = cache.expand(k)?;
-        let actions = self.candidate_embeds(candidates, obs.state.ee_position)?;
+        let actions = self.candidate_embeds(candidates, &obs.state)?;
         let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
         let out = self
             .decoder
@@ -981,6 +1021,8 @@ pub(crate) mod tests {
             ("no-depth", Box::new(|c| c.use_depth = false)),
             ("no-d3se", Box::new(|c| c.scene.d3se = false)),
             ("action-point", Box::new(|c| c.action_point = true)),
+            ("sub-points", Box::new(|c| c.scene.sub_points = 4)),
+            ("gripper-state", Box::new(|c| c.gripper_state = true)),
             ("fps", Box::new(|c| c.scene.aggregation = Aggregation::Fps)),
             (
                 "voxel",
@@ -1053,6 +1095,45 @@ pub(crate) mod tests {
         cfg.action_point = true;
         cfg.scene.d3se = false;
         assert!(cfg.check().unwrap_err().contains("action_point"));
+    }
+
+    #[test]
+    fn the_gripper_state_reaches_the_scores_only_when_configured() {
+        let c = candidates(3);
+        let change = |model: &VeriSpace| {
+            let mut obs = observation(64, 64);
+            obs.state.gripper = 1.0;
+            let open = model
+                .score(&model.encode_prefix(&obs).unwrap(), &c)
+                .unwrap();
+            obs.state.gripper = 0.3;
+            let holding = model
+                .score(&model.encode_prefix(&obs).unwrap(), &c)
+                .unwrap();
+            open.scores
+                .iter()
+                .zip(&holding.scores)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max)
+        };
+        let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        assert!(!plain.config().gripper_state);
+        assert_eq!(change(&plain), 0.0);
+        let mut cfg = plain.config().clone();
+        cfg.gripper_state = true;
+        let vm = VarMap::new();
+        let model = VeriSpace::new(
+            cfg,
+            super::super::text::build_tiny_tokenizer(300).unwrap(),
+            stats(),
+            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
+        )
+        .unwrap();
+        assert!(change(&model) > 1e-6, "the scores read the gripper opening");
+        let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
+        assert!(names
+            .iter()
+            .any(|n| n.starts_with("robot_state.") && TRAINED.iter().any(|p| n.starts_with(p))));
     }
 
     #[test]

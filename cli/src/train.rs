@@ -542,19 +542,15 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         options.sub_points
     );
     let device = Device::Cpu;
-    let load_policy = || {
-        policy::load_checkpoint(&options.policy, &device)
-            .with_context(|| format!("loading the base policy from {}", options.policy.display()))
+    // One policy samples the candidates and, with `--dagger-share`, drives the replay.
+    let replay = Dagger {
+        policy: policy::load_checkpoint(&options.policy, &device).with_context(|| {
+            format!("loading the base policy from {}", options.policy.display())
+        })?,
+        share: options.dagger_share,
     };
-    let policy = load_policy()?;
-    let dagger = if options.dagger_share > 0.0 {
-        Some(Dagger {
-            policy: load_policy()?,
-            share: options.dagger_share,
-        })
-    } else {
-        None
-    };
+    let policy = &replay.policy;
+    let dagger = (replay.share > 0.0).then_some(&replay);
     let state_path = options.out.join("train_state.json");
     let resume_from = if options.resume && state_path.exists() {
         let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
@@ -572,8 +568,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let (mut train_set, mut val_set, mut tied) = (Vec::new(), Vec::new(), 0);
     for &task in &options.tasks {
         let (e, t) = build_examples(
-            &policy,
-            dagger.as_ref(),
+            policy,
+            dagger,
             options,
             task,
             0..options.episodes as u64,
@@ -584,13 +580,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         tied += t;
         let val_seeds = VAL_FIRST_SEED..VAL_FIRST_SEED + options.val_episodes as u64;
         let (e, t) = build_examples(
-            &policy,
-            dagger.as_ref(),
-            options,
-            task,
-            val_seeds,
-            &mut rng,
-            &data_bar,
+            policy, dagger, options, task, val_seeds, &mut rng, &data_bar,
         )?;
         val_set.extend(e);
         tied += t;
@@ -609,7 +599,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "preference data built"
     );
 
-    let cfg = model_config(&policy, options);
+    let cfg = model_config(policy, options);
     let stats = policy.config().action_stats.clone();
     let text = policy.text().clone();
     let (model, mut weights) = checkpoint::init(cfg, text.clone(), stats.clone(), &device)?;

@@ -406,8 +406,14 @@ impl VeriSpace {
         let tokens = self.vision.forward(&pixels)?.squeeze(0)?;
         let patches = if self.cfg.use_depth {
             let grid = self.cfg.vision.grid();
-            if w < grid || h < grid {
-                candle_core::bail!("a {w}x{h} image is smaller than the {grid}x{grid} patch grid");
+            // The finest point grid the scene encoding reads: the patches', or their
+            // sub-cells' (`sub_points`, at least 1 by the configuration check).
+            let s = self.cfg.scene.sub_points;
+            if w < grid * s || h < grid * s {
+                candle_core::bail!(
+                    "a {w}x{h} image is smaller than the {0}x{0} point grid ({grid}x{grid} patches, {s}x{s} points each)",
+                    grid * s
+                );
             }
             let range = DepthRange {
                 min_m: self.cfg.depth_min_m,
@@ -421,13 +427,6 @@ impl VeriSpace {
                 &cam.extrinsics,
                 range,
             );
-            let s = self.cfg.scene.sub_points.max(1);
-            if w < grid * s || h < grid * s {
-                candle_core::bail!(
-                    "a {w}x{h} image is smaller than the {0}x{0} sub-point grid",
-                    grid * s
-                );
-            }
             let sub = (s > 1).then(|| patch_points(&map, grid * s, grid * s));
             Some((patch_points(&map, grid, grid), sub))
         } else {
@@ -1057,24 +1056,29 @@ pub(crate) mod tests {
         }
     }
 
+    /// The largest change in three candidates' scores when the observation's robot state
+    /// is changed by `change`.
+    fn score_shift(model: &VeriSpace, change: impl Fn(&mut RobotState)) -> f32 {
+        let c = candidates(3);
+        let mut obs = observation(64, 64);
+        let before = model
+            .score(&model.encode_prefix(&obs).unwrap(), &c)
+            .unwrap();
+        change(&mut obs.state);
+        let after = model
+            .score(&model.encode_prefix(&obs).unwrap(), &c)
+            .unwrap();
+        before
+            .scores
+            .iter()
+            .zip(&after.scores)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max)
+    }
+
     #[test]
     fn the_action_point_starts_from_the_observed_end_effector() {
-        let c = candidates(3);
-        let moved = |model: &VeriSpace| {
-            let mut obs = observation(64, 64);
-            let here = model
-                .score(&model.encode_prefix(&obs).unwrap(), &c)
-                .unwrap();
-            obs.state.ee_position[0] += 0.05;
-            let there = model
-                .score(&model.encode_prefix(&obs).unwrap(), &c)
-                .unwrap();
-            here.scores
-                .iter()
-                .zip(&there.scores)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max)
-        };
+        let moved = |model: &VeriSpace| score_shift(model, |s| s.ee_position[0] += 0.05);
         let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
         // Without the action point nothing reads the robot state.
         assert!(!plain.config().action_point);
@@ -1099,23 +1103,8 @@ pub(crate) mod tests {
 
     #[test]
     fn the_gripper_state_reaches_the_scores_only_when_configured() {
-        let c = candidates(3);
-        let change = |model: &VeriSpace| {
-            let mut obs = observation(64, 64);
-            obs.state.gripper = 1.0;
-            let open = model
-                .score(&model.encode_prefix(&obs).unwrap(), &c)
-                .unwrap();
-            obs.state.gripper = 0.3;
-            let holding = model
-                .score(&model.encode_prefix(&obs).unwrap(), &c)
-                .unwrap();
-            open.scores
-                .iter()
-                .zip(&holding.scores)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0.0, f32::max)
-        };
+        // The test observation's gripper is open (1.0); 0.3 is closed on an object.
+        let change = |model: &VeriSpace| score_shift(model, |s| s.gripper = 0.3);
         let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
         assert!(!plain.config().gripper_state);
         assert_eq!(change(&plain), 0.0);

@@ -11,7 +11,8 @@
 //! cloning otherwise never sees.
 //!
 //! With a [`Dagger`] driver (`--dagger-policy`), each step executes, with the given
-//! probability, the learned policy's greedy action instead of the expert's, and the file still
+//! probability, the learned policy's action (greedy, or sampled at `--dagger-temperature`)
+//! instead of the expert's, and the file still
 //! records the expert's action (DAgger, Ross et al. 2011): the data then covers the states the
 //! policy itself drifts into, which is where a behaviour-cloned policy fails. Such episodes are
 //! kept whether or not they succeed, since every label is the expert's; `meta.success` says
@@ -54,16 +55,27 @@ pub struct CollectOptions {
 /// them.
 pub struct Dagger {
     pub policy: BasePolicy,
-    /// Probability that a step executes the policy's greedy action (0..=1).
+    /// Probability that a step executes the policy's action (0..=1).
     pub share: f32,
+    /// Temperature of that action: 0 is the greedy one; the evaluation's sampling
+    /// temperature puts the replay in the states a verifier that picks among such samples
+    /// drives into.
+    pub temperature: f32,
 }
 
 impl std::fmt::Debug for Dagger {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Dagger")
             .field("share", &self.share)
+            .field("temperature", &self.temperature)
             .finish()
     }
+}
+
+/// Refuses a `--dagger-temperature` that the fabric would refuse as a sampling temperature.
+pub fn check_dagger_temperature(temperature: f32) -> anyhow::Result<()> {
+    verispace_common::validate::check_temperature(temperature, &verispace_common::Limits::default())
+        .map_err(|e| anyhow::anyhow!("--dagger-temperature: {e}"))
 }
 
 /// What a collection wrote.
@@ -98,6 +110,7 @@ pub fn collect(options: &CollectOptions) -> anyhow::Result<CollectSummary> {
             "env": options.env,
             "noise": options.noise,
             "dagger_share": options.dagger.as_ref().map(|d| d.share),
+            "dagger_temperature": options.dagger.as_ref().map(|d| d.temperature),
         });
         let mut writer = Writer::create(&path, &env_args)?;
         let mut seed = options.first_seed;
@@ -163,7 +176,9 @@ pub fn run_expert(
                 dagger
                     .policy
                     .input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-            executed = dagger.policy.sample(&input, 1, 0.0, &mut rng)?[0];
+            executed = dagger
+                .policy
+                .sample(&input, 1, dagger.temperature, &mut rng)?[0];
         } else if noise > 0.0 {
             for d in 0..3 {
                 executed.0[d] += noise * unit.sample(&mut rng);
@@ -240,6 +255,7 @@ pub fn demonstrate(
             "variant": "nominal",
             "noise": noise,
             "dagger_share": dagger.map(|d| d.share),
+            "dagger_temperature": dagger.map(|d| d.temperature),
             "success": success,
         }),
     }))

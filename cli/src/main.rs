@@ -64,9 +64,12 @@ enum Command {
         /// them (DAgger); episodes are then kept whether or not they succeed.
         #[arg(long)]
         dagger_policy: Option<PathBuf>,
-        /// Probability that a step executes the `--dagger-policy`'s greedy action.
+        /// Probability that a step executes the `--dagger-policy`'s action.
         #[arg(long, default_value_t = 0.5)]
         dagger_share: f32,
+        /// Sampling temperature of the `--dagger-policy`'s action; 0 is its greedy action.
+        #[arg(long, default_value_t = 0.0)]
+        dagger_temperature: f32,
     },
     /// Train the base policy by behaviour cloning on demonstrations (HDF5), with checkpoints
     /// and resume.
@@ -319,11 +322,13 @@ async fn main() -> anyhow::Result<()> {
             noise,
             dagger_policy,
             dagger_share,
+            dagger_temperature,
         } => {
             anyhow::ensure!(
                 (0.0..=1.0).contains(&dagger_share),
                 "--dagger-share must be within 0..=1, got {dagger_share}"
             );
+            verispace_cli::collect::check_dagger_temperature(dagger_temperature)?;
             let dagger = match dagger_policy {
                 Some(path) => Some(verispace_cli::collect::Dagger {
                     policy: verispace_nn::policy::load_checkpoint(
@@ -331,6 +336,7 @@ async fn main() -> anyhow::Result<()> {
                         &candle_core::Device::Cpu,
                     )?,
                     share: dagger_share,
+                    temperature: dagger_temperature,
                 }),
                 None => None,
             };

@@ -171,6 +171,12 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub dagger_share: f32,
+    /// Sampling temperature of the policy's action on the replayed steps it drives; 0 is
+    /// its greedy action. At the candidates' `--temperature` the replay reaches the states
+    /// that a verifier choosing among such samples drives into.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub dagger_temperature: f32,
     /// Optimiser steps in all (a resumed run counts the steps already done).
     #[arg(long, default_value_t = 1500)]
     pub steps: usize,
@@ -536,6 +542,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "--dagger-share must be within 0..=1, got {}",
         options.dagger_share
     );
+    crate::collect::check_dagger_temperature(options.dagger_temperature)?;
     anyhow::ensure!(
         (1..=8).contains(&options.sub_points),
         "--sub-points must be within 1..=8 (points per patch side), got {}",
@@ -548,6 +555,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             format!("loading the base policy from {}", options.policy.display())
         })?,
         share: options.dagger_share,
+        temperature: options.dagger_temperature,
     };
     let policy = &replay.policy;
     let dagger = (replay.share > 0.0).then_some(&replay);

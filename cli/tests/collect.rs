@@ -77,7 +77,11 @@ fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
     let (policy, _weights) =
         verispace_nn::policy::init(cfg, text, &candle_core::Device::Cpu).unwrap();
     // An untrained policy drives every step, so the episode fails, and is kept all the same.
-    let dagger = Dagger { policy, share: 1.0 };
+    let dagger = Dagger {
+        policy,
+        share: 1.0,
+        temperature: 0.0,
+    };
     let demo = demonstrate(Task::Carrot, 3, 0.0, Some(&dagger), &EnvConfig::default())
         .unwrap()
         .expect("DAgger episodes are kept");
@@ -91,4 +95,22 @@ fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
         demo.frame_rgb(5) != expert_only.frame_rgb(5),
         "the policy drove"
     );
+    // Sampled rather than greedy, the policy drives elsewhere, and the file says how.
+    let sampling = Dagger {
+        temperature: 1.0,
+        ..dagger
+    };
+    let sampled = demonstrate(Task::Carrot, 3, 0.0, Some(&sampling), &EnvConfig::default())
+        .unwrap()
+        .expect("DAgger episodes are kept");
+    assert_eq!(sampled.meta["dagger_temperature"], 1.0);
+    assert_eq!(sampled.actions[0], expert_only.actions[0]);
+    assert!(
+        sampled.frame_rgb(5) != demo.frame_rgb(5),
+        "the sampled actions differ from the greedy ones"
+    );
+    assert!(verispace_cli::collect::check_dagger_temperature(-0.5)
+        .unwrap_err()
+        .to_string()
+        .contains("--dagger-temperature"));
 }

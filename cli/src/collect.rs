@@ -12,11 +12,10 @@
 //!
 //! With a [`Dagger`] driver (`--dagger-policy`), each step executes, with the given
 //! probability, the learned policy's action (greedy, or sampled at `--dagger-temperature`)
-//! instead of the expert's, and the file still
-//! records the expert's action (DAgger, Ross et al. 2011): the data then covers the states the
-//! policy itself drifts into, which is where a behaviour-cloned policy fails. Such episodes are
-//! kept whether or not they succeed, since every label is the expert's; `meta.success` says
-//! which did.
+//! instead of the expert's, and the file still records the expert's action (DAgger, Ross et
+//! al. 2011): the data then covers the states the policy itself drifts into, which is where a
+//! behaviour-cloned policy fails. Such episodes are kept whether or not they succeed, since
+//! every label is the expert's; `meta.success` says which did.
 
 use std::path::PathBuf;
 

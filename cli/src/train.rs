@@ -195,6 +195,14 @@ pub struct TrainOptions {
     /// Weight of the reasoning cross-entropy (`lambda`).
     #[arg(long, default_value_t = 0.02)]
     pub lambda: f64,
+    /// Weight of an auxiliary regression, by a training-only linear head on the mean hidden
+    /// state of each candidate's action tokens, of the candidate's normalised difference from
+    /// the expert's action in each `--label-dims` dimension (mean squared error). Bradley-Terry
+    /// says only which of two candidates is nearer; this says by how much and where, so that
+    /// the action tokens' states have to carry where the expert would go. 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub error_aux: f64,
     /// Candidates per timestep whose step-3 reasoning is trained, drawn afresh at every step
     /// (the cross-entropy of all `N` would cost more than the scoring itself).
     #[arg(long, default_value_t = 2)]
@@ -251,6 +259,8 @@ pub struct TrainReport {
     /// Means over the last 50 steps.
     pub train_bt_loss: f32,
     pub train_reasoning_loss: f32,
+    /// The `--error-aux` regression's mean squared error (0 when it is off).
+    pub train_error_aux_loss: f32,
     pub train_pair_accuracy: f32,
     /// Fraction of held-out pairs the served model orders correctly.
     pub val_pair_accuracy: f32,
@@ -278,6 +288,8 @@ pub struct Example {
     pub errors: Vec<f32>,
     /// `(winner, loser)` indices into `candidates`.
     pub pairs: Vec<(u32, u32)>,
+    /// The expert's action at this step, which the labels measure against.
+    pub expert: Action,
     /// SGAR steps 1 and 2 of the observation.
     pub grounding: String,
     pub relations: String,
@@ -303,16 +315,43 @@ impl Example {
 pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats, dims: &[usize]) -> f32 {
     let sum: f32 = dims
         .iter()
-        .map(|&d| {
-            let range = if stats.mask[d] {
-                stats.q99[d] - stats.q01[d]
-            } else {
-                1.0
-            };
-            ((a.0[d] - expert.0[d]) / range).powi(2)
-        })
+        .map(|&d| normalised_difference(a, expert, stats, d).powi(2))
         .sum();
     (sum / dims.len().max(1) as f32).sqrt()
+}
+
+/// `a - expert` in dimension `d`, divided by the dimension's q01..q99 range (the gripper's
+/// is 0..1).
+fn normalised_difference(a: &Action, expert: &Action, stats: &ActionStats, d: usize) -> f32 {
+    let range = if stats.mask[d] {
+        stats.q99[d] - stats.q01[d]
+    } else {
+        1.0
+    };
+    (a.0[d] - expert.0[d]) / range
+}
+
+/// Prefix of the training-only weights (the `--error-aux` head): saved with the checkpoint so
+/// that `--resume` continues them, never read when scoring.
+pub const TRAIN_ONLY: &str = "train_aux.";
+
+/// The `--error-aux` targets of `e`, `[k, dims]`: each candidate's normalised difference from
+/// the expert's action in each label dimension.
+fn error_targets(
+    e: &Example,
+    stats: &ActionStats,
+    dims: &[usize],
+    device: &Device,
+) -> candle_core::Result<Tensor> {
+    let values: Vec<f32> = e
+        .candidates
+        .iter()
+        .flat_map(|c| {
+            dims.iter()
+                .map(move |&d| normalised_difference(c, &e.expert, stats, d))
+        })
+        .collect();
+    Tensor::from_vec(values, (e.candidates.len(), dims.len()), device)
 }
 
 /// Every pair of `errors`' indices whose errors differ by at least `margin`, as `(winner,
@@ -391,6 +430,7 @@ pub fn build_examples(
                         candidates,
                         errors,
                         pairs,
+                        expert: *expert,
                         grounding: notes[0].grounding.clone(),
                         relations: notes[0].relations.clone(),
                         effects: notes.into_iter().map(|n| n.effect).collect(),
@@ -544,6 +584,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     );
     crate::collect::check_dagger_temperature(options.dagger_temperature)?;
     anyhow::ensure!(
+        options.error_aux.is_finite() && options.error_aux >= 0.0,
+        "--error-aux must be a finite weight of at least 0, got {}",
+        options.error_aux
+    );
+    anyhow::ensure!(
         (1..=8).contains(&options.sub_points),
         "--sub-points must be within 1..=8 (points per patch side), got {}",
         options.sub_points
@@ -611,6 +656,18 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let stats = policy.config().action_stats.clone();
     let text = policy.text().clone();
     let (model, mut weights) = checkpoint::init(cfg, text.clone(), stats.clone(), &device)?;
+    // Created before a resume loads the checkpoint, so that it is loaded too.
+    let error_head = (options.error_aux > 0.0)
+        .then(|| {
+            candle_nn::linear(
+                model.config().decoder.hidden_size,
+                options.label_dims.len(),
+                candle_nn::VarBuilder::from_varmap(&weights, candle_core::DType::F32, &device)
+                    .pp(TRAIN_ONLY)
+                    .pp("error"),
+            )
+        })
+        .transpose()?;
     match resume_from {
         Some(_) => weights
             .load(options.out.join("model.safetensors"))
@@ -621,7 +678,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         let data = weights.data().lock().expect("not poisoned");
         let mut names: Vec<&String> = data
             .keys()
-            .filter(|n| TRAINED.iter().any(|p| n.starts_with(p)))
+            .filter(|n| TRAINED.iter().any(|p| n.starts_with(p)) || n.starts_with(TRAIN_ONLY))
             .collect();
         names.sort();
         names.iter().map(|n| data[*n].clone()).collect()
@@ -648,12 +705,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         Ok(())
     };
     let train_started = Instant::now();
-    let mut recent = RunningMeans::<3>::default();
+    let mut recent = RunningMeans::<4>::default();
     let mut val: Option<Validation> = None;
     for step in first_step..options.steps {
         opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
         let mut losses = Vec::with_capacity(options.batch);
-        let (mut bt_sum, mut ce_sum, mut right, mut pairs) = (0.0, 0.0, 0.0, 0usize);
+        let (mut bt_sum, mut ce_sum, mut aux_sum, mut right, mut pairs) =
+            (0.0, 0.0, 0.0, 0.0, 0usize);
         for _ in 0..options.batch {
             let e = &train_set[order.random_range(0..train_set.len())];
             let reasoning = options
@@ -666,20 +724,33 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
             pairs += e.pairs.len();
             bt_sum += bt.to_scalar::<f32>()?;
-            let loss = match out.reasoning_loss {
+            let mut loss = match out.reasoning_loss {
                 Some(ce) => {
                     ce_sum += ce.to_scalar::<f32>()?;
                     (bt + (ce * options.lambda)?)?
                 }
                 None => bt,
             };
+            if let Some(head) = &error_head {
+                let targets = error_targets(e, &stats, &options.label_dims, &device)?;
+                let mse = (candle_nn::Module::forward(head, &out.action_hidden)? - targets)?
+                    .sqr()?
+                    .mean_all()?;
+                aux_sum += mse.to_scalar::<f32>()?;
+                loss = (loss + (mse * options.error_aux)?)?;
+            }
             losses.push(loss);
         }
         let loss = (Tensor::stack(&losses, 0)?.sum_all()? / options.batch as f64)?;
         opt.backward_step(&loss)?;
         let n = options.batch as f32;
-        recent.push([bt_sum / n, ce_sum / n, right / pairs.max(1) as f32]);
-        let [bt, ce, acc] = recent.mean();
+        recent.push([
+            bt_sum / n,
+            ce_sum / n,
+            aux_sum / n,
+            right / pairs.max(1) as f32,
+        ]);
+        let [bt, ce, aux, acc] = recent.mean();
         let val_accuracy = val.map_or(f32::NAN, |v| v.pair_accuracy);
         train_bar.set_message(format!(
             "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
@@ -693,6 +764,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                 step = step + 1,
                 bt_loss = bt,
                 reasoning_loss = ce,
+                error_aux_loss = aux,
                 pair_accuracy = acc,
                 val_pair_accuracy = v.pair_accuracy,
                 val_chosen_error = v.chosen_error,
@@ -707,7 +779,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         None => validate(&model, &val_set)?,
     };
     train_bar.finish();
-    let [train_bt_loss, train_reasoning_loss, train_pair_accuracy] = recent.mean();
+    let [train_bt_loss, train_reasoning_loss, train_error_aux_loss, train_pair_accuracy] =
+        recent.mean();
     Ok(TrainReport {
         variant: options.variant,
         steps: options.steps,
@@ -718,6 +791,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         tied_timesteps: tied,
         train_bt_loss,
         train_reasoning_loss,
+        train_error_aux_loss,
         train_pair_accuracy,
         val_pair_accuracy: val.pair_accuracy,
         val_chosen_error: val.chosen_error,

@@ -34,12 +34,14 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         margin: 0.01,
         noise: 0.005,
         dagger_share: 0.0,
+        dagger_temperature: 0.0,
         steps: 3,
         batch: 2,
         lr: 1e-3,
         warmup: 1,
         weight_decay: 0.0,
         lambda: 0.1,
+        error_aux: 0.5,
         reasoning_candidates: 2,
         checkpoint_every: 3,
         seed: 0,
@@ -58,6 +60,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     // Up to C(4, 2) = 6 pairs per timestep.
     assert!(report.train_pairs > 0 && report.train_pairs <= 6 * report.train_timesteps);
     assert!(report.train_bt_loss.is_finite() && report.train_reasoning_loss > 0.0);
+    assert!(report.train_error_aux_loss > 0.0, "{report:?}");
     assert!((0.0..=1.0).contains(&report.val_pair_accuracy));
     // The nearest candidate is never farther than the chosen or an average one.
     assert!(report.val_oracle_error.is_finite() && report.val_oracle_error >= 0.0);
@@ -82,6 +85,11 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         .unwrap();
     assert_eq!(diff, 0.0);
     assert!(verifier_weights.keys().any(|k| k.starts_with("scene.")));
+    // The training-only head is saved for `--resume`, so the resume below also checks that
+    // it loads.
+    assert!(verifier_weights
+        .keys()
+        .any(|k| k.starts_with(verispace_cli::train::TRAIN_ONLY)));
 
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Prompted);
@@ -110,8 +118,10 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.action_point = false;
     options.sub_points = 1;
     options.gripper_state = false;
+    options.error_aux = 0.0;
     let report = train(&options).unwrap();
     assert_eq!(report.train_reasoning_loss, 0.0);
+    assert_eq!(report.train_error_aux_loss, 0.0);
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
     assert_eq!(model.config().reasoning, Reasoning::Off);
     assert!(!model.config().reward_reads_action && !model.config().action_point);
@@ -125,6 +135,14 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.dagger_share = 1.0;
     let report = train(&options).unwrap();
     assert!(report.train_timesteps > 0 && report.val_timesteps > 0);
+    // Sampled rather than greedy, the policy's steps still give examples.
+    options.dagger_temperature = 1.0;
+    let report = train(&options).unwrap();
+    assert!(report.train_timesteps > 0);
+    options.dagger_temperature = -1.0;
+    let refused = train(&options).unwrap_err().to_string();
+    assert!(refused.contains("--dagger-temperature"), "{refused}");
+    options.dagger_temperature = 0.0;
     options.dagger_share = 1.5;
     let refused = train(&options).unwrap_err().to_string();
     assert!(refused.contains("--dagger-share"), "{refused}");

@@ -265,6 +265,9 @@ pub struct TrainOutput {
     pub scores: Tensor,
     /// The mean cross-entropy of the reasoning targets' tokens, when they were given.
     pub reasoning_loss: Option<Tensor>,
+    /// `[k, hidden]`: the mean hidden state of each candidate's action tokens (what a reward
+    /// head that reads the action sees), for training-only auxiliary heads.
+    pub action_hidden: Tensor,
 }
 
 /// The assembled verifier.
@@ -672,6 +675,7 @@ impl VeriSpace {
         Ok(TrainOutput {
             scores,
             reasoning_loss,
+            action_hidden: out.hidden.narrow(1, 0, ACTION_DIM)?.mean(1)?,
         })
     }
 

@@ -22,10 +22,10 @@
 //! **Loss.** Bradley-Terry over all the step's pairs plus `lambda` times the reasoning
 //! cross-entropy (see `verispace_verifier::model::prompt::ReasoningTargets`), and, with
 //! `--error-aux`, a training-only regression of each candidate's difference from the expert's
-//! action ([`TRAIN_ONLY`]). All `N`
-//! candidates continue one shared prefix, so no scene is encoded twice. AdamW, linear warm-up
-//! to a constant rate. Validation pair accuracy is measured through the serving path
-//! (`encode_prefix` then `score`) on held-out episodes (other seeds).
+//! action ([`TRAIN_ONLY`]). All `N` candidates continue one shared prefix, so no scene is
+//! encoded twice. AdamW, linear warm-up to a constant rate. Validation pair accuracy is
+//! measured through the serving path (`encode_prefix` then `score`) on held-out episodes
+//! (other seeds).
 //!
 //! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and

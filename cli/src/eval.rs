@@ -93,6 +93,14 @@ pub struct EvalOptions {
     /// Write the k-scaling plot (PNG) here.
     #[arg(long)]
     pub plot: Option<PathBuf>,
+    /// Cells already measured, in JSON files that `--json` wrote, comma-separated: a cell
+    /// whose method, task, variant, k and episode count match one of them is taken from it
+    /// instead of being run again, and shows in the tables, the JSON and the plot as measured
+    /// there. The files must come from the same checkpoints and `--temperature`, which the
+    /// cells do not record; the seeds are fixed, so such a cell would measure the same
+    /// successes again.
+    #[arg(long, value_delimiter = ',')]
+    pub reuse: Vec<PathBuf>,
     /// Show a progress bar on stderr.
     #[arg(skip = true)]
     pub progress: bool,
@@ -301,12 +309,28 @@ pub struct EvalReport {
     tables: Vec<(Table, String, String, usize)>,
 }
 
-/// Runs every cell the tables need (each once, however many tables show it).
+/// The cells of the JSON files in `paths`, as `--json` wrote them.
+fn read_cells(paths: &[PathBuf]) -> anyhow::Result<Vec<Cell>> {
+    let mut cells = Vec::new();
+    for path in paths {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("--reuse: reading {}", path.display()))?;
+        let read: Vec<Cell> = serde_json::from_str(&text).with_context(|| {
+            format!(
+                "--reuse: {} is not a list of cells as `--json` writes them",
+                path.display()
+            )
+        })?;
+        cells.extend(read);
+    }
+    Ok(cells)
+}
+
+/// Runs every cell the tables need (each once, however many tables show it), except those
+/// found in the `--reuse` files.
 pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
     let device = Device::Cpu;
-    let policy = verispace_nn::policy::load_checkpoint(&options.policy, &device)
-        .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
     let plan = plan(options);
     let mut distinct: Vec<(Method, Variant, usize)> = Vec::new();
     for (_, m, v, k) in &plan {
@@ -314,11 +338,31 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             distinct.push((*m, *v, *k));
         }
     }
+    let measured = read_cells(&options.reuse)?;
+    let reused = |method: Method, variant: Variant, k: usize, task: Task| {
+        measured.iter().find(|c| {
+            c.method == method.name()
+                && c.task == task.slug()
+                && c.variant == variant.slug()
+                && c.k == k
+                && c.episodes == options.episodes
+        })
+    };
+    let to_run = |method: Method, variant: Variant, k: usize| {
+        options
+            .tasks
+            .iter()
+            .filter(|t| reused(method, variant, k, **t).is_none())
+            .count()
+    };
+    let policy = verispace_nn::policy::load_checkpoint(&options.policy, &device)
+        .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
     let mut verifiers: BTreeMap<Method, VeriSpace> = BTreeMap::new();
-    for (method, _, _) in &distinct {
-        if let (Some(dir), false) = (
+    for (method, variant, k) in &distinct {
+        if let (Some(dir), false, true) = (
             method.checkpoint(&options.models),
             verifiers.contains_key(method),
+            to_run(*method, *variant, *k) > 0,
         ) {
             let model = checkpoint::load(&dir, &device).with_context(|| {
                 format!(
@@ -330,11 +374,19 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             verifiers.insert(*method, model);
         }
     }
-    let total = distinct.len() * options.tasks.len() * options.episodes;
+    let total: usize = distinct
+        .iter()
+        .map(|(m, v, k)| to_run(*m, *v, *k) * options.episodes)
+        .sum();
     let bar = crate::progress::bar(total, options.progress, "episodes");
     let mut cells = Vec::new();
     for (method, variant, k) in &distinct {
         for task in &options.tasks {
+            if let Some(cell) = reused(*method, *variant, *k, *task) {
+                tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, "cell reused");
+                cells.push(cell.clone());
+                continue;
+            }
             bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
             let results = run_episodes(options.episodes, options.workers, |i| {
                 let seed = EVAL_FIRST_SEED + i as u64;
@@ -557,6 +609,7 @@ mod tests {
             json: None,
             markdown: None,
             plot: None,
+            reuse: Vec::new(),
             progress: false,
         };
         let plan = plan(&options);

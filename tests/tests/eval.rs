@@ -1,5 +1,6 @@
 //! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
-//! the documented fields, the Markdown has its tables, and the plot is a PNG.
+//! the documented fields, the Markdown has its tables, the plot is a PNG, and `--reuse` takes
+//! cells from that JSON instead of running them.
 
 use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
 use verispace_sim::Task;
@@ -24,6 +25,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         json: Some(root.join("eval.json")),
         markdown: Some(root.join("eval.md")),
         plot: Some(root.join("k-scaling.png")),
+        reuse: Vec::new(),
         progress: false,
     };
     let report = eval(&options).unwrap();
@@ -68,6 +70,52 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     );
     let png = std::fs::read(root.join("k-scaling.png")).unwrap();
     assert_eq!(&png[..4], b"\x89PNG");
+
+    // With the JSON to reuse, every cell is taken from it: nothing runs, so no verifier is
+    // loaded, and the cells are the ones measured.
+    let no_models = root.join("no-models");
+    let reused = eval(&EvalOptions {
+        models: no_models.clone(),
+        reuse: vec![root.join("eval.json")],
+        json: None,
+        markdown: None,
+        plot: None,
+        ..options.clone()
+    })
+    .unwrap();
+    assert_eq!(reused.cells, report.cells);
+    // A cell the file lacks (k = 4), or one measured over a different episode count, runs:
+    // here it needs the verifier that is absent.
+    for (ks, episodes) in [(vec![1, 2, 4], 1), (vec![1, 2], 2)] {
+        let err = eval(&EvalOptions {
+            models: no_models.clone(),
+            reuse: vec![root.join("eval.json")],
+            ks,
+            episodes,
+            json: None,
+            markdown: None,
+            plot: None,
+            ..options.clone()
+        })
+        .unwrap_err();
+        assert!(
+            format!("{err:#}").contains("no-models/verispace"),
+            "{err:#}"
+        );
+    }
+    // A file that is not a list of cells is refused, naming the flag and the file.
+    let err = eval(&EvalOptions {
+        reuse: vec![root.join("eval.md")],
+        json: None,
+        markdown: None,
+        plot: None,
+        ..options.clone()
+    })
+    .unwrap_err();
+    assert!(
+        format!("{err:#}").contains("--reuse") && format!("{err:#}").contains("eval.md"),
+        "{err:#}"
+    );
 
     // A table whose checkpoint is missing is refused, naming it.
     let err = eval(&EvalOptions {

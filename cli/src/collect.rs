@@ -15,7 +15,10 @@
 //! instead of the expert's, and the file still records the expert's action (DAgger, Ross et
 //! al. 2011): the data then covers the states the policy itself drifts into, which is where a
 //! behaviour-cloned policy fails. Such episodes are kept whether or not they succeed, since
-//! every label is the expert's; `meta.success` says which did.
+//! every label is the expert's; `meta.success` says which did. With a [`Chooser`] the policy's
+//! action on those steps is instead a verifier's pick among `k` samples, so that the data
+//! covers the states that verifier drives into (`verispace train --dagger-verifier`, to train
+//! the next verifier on the current one's states).
 
 use std::path::PathBuf;
 
@@ -27,6 +30,7 @@ use verispace_dataset::{Demo, Writer};
 use verispace_nn::policy::BasePolicy;
 use verispace_sim::render::Frame;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
+use verispace_verifier::model::verispace::VeriSpace;
 
 /// Steps kept after the first success.
 pub const STEPS_AFTER_SUCCESS: usize = 3;
@@ -60,6 +64,14 @@ pub struct Dagger {
     /// temperature puts the replay in the states a verifier that picks among such samples
     /// drives into.
     pub temperature: f32,
+    /// A verifier that picks the executed action among the policy's samples, if given.
+    pub chooser: Option<Chooser>,
+}
+
+/// A verifier choosing among `k` of the policy's samples at the [`Dagger`]'s temperature.
+pub struct Chooser {
+    pub verifier: VeriSpace,
+    pub k: usize,
 }
 
 impl std::fmt::Debug for Dagger {
@@ -67,6 +79,7 @@ impl std::fmt::Debug for Dagger {
         f.debug_struct("Dagger")
             .field("share", &self.share)
             .field("temperature", &self.temperature)
+            .field("chooser_k", &self.chooser.as_ref().map(|c| c.k))
             .finish()
     }
 }
@@ -175,9 +188,19 @@ pub fn run_expert(
                 dagger
                     .policy
                     .input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-            executed = dagger
-                .policy
-                .sample(&input, 1, dagger.temperature, &mut rng)?[0];
+            executed = match &dagger.chooser {
+                Some(chooser) => {
+                    let candidates =
+                        dagger
+                            .policy
+                            .sample(&input, chooser.k, dagger.temperature, &mut rng)?;
+                    let observation = episode.observation("dagger", &frame, 0);
+                    crate::eval::verifier_choice(&chooser.verifier, &observation, &candidates)?
+                }
+                None => dagger
+                    .policy
+                    .sample(&input, 1, dagger.temperature, &mut rng)?[0],
+            };
         } else if noise > 0.0 {
             for d in 0..3 {
                 executed.0[d] += noise * unit.sample(&mut rng);

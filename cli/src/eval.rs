@@ -23,7 +23,7 @@ use candle_core::Device;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
-use verispace_common::Action;
+use verispace_common::{Action, Observation};
 use verispace_nn::policy::BasePolicy;
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
@@ -198,15 +198,7 @@ pub fn run_episode(
         let action: Action = match (verifier, observation) {
             (Some(verifier), Some(observation)) => {
                 let candidates = policy.sample(&input, k, temperature, rng)?;
-                let prefix = verifier.encode_prefix(&observation)?;
-                let scores = verifier.score(&prefix, &candidates)?.scores;
-                let best = scores
-                    .iter()
-                    .enumerate()
-                    .max_by(|a, b| a.1.total_cmp(b.1))
-                    .map(|(i, _)| i)
-                    .context("the verifier returned no score")?;
-                candidates[best]
+                verifier_choice(verifier, &observation, &candidates)?
             }
             _ => policy.sample(&input, 1, 0.0, rng)?[0],
         };
@@ -217,6 +209,23 @@ pub fn run_episode(
         success: episode.success(),
         step_ms,
     })
+}
+
+/// The candidate `verifier` scores highest for `observation`.
+pub fn verifier_choice(
+    verifier: &VeriSpace,
+    observation: &Observation,
+    candidates: &[Action],
+) -> anyhow::Result<Action> {
+    let prefix = verifier.encode_prefix(observation)?;
+    let scores = verifier.score(&prefix, candidates)?.scores;
+    let best = scores
+        .iter()
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map(|(i, _)| i)
+        .context("the verifier returned no score")?;
+    Ok(candidates[best])
 }
 
 /// The sampling stream of the episode from `seed` in a cell of `k` candidates.

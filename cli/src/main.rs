@@ -337,6 +337,7 @@ async fn main() -> anyhow::Result<()> {
                     )?,
                     share: dagger_share,
                     temperature: dagger_temperature,
+                    chooser: None,
                 }),
                 None => None,
             };

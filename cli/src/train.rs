@@ -9,8 +9,10 @@
 //! every pair of the `C(N, 2)` whose RMSEs differ by at least `margin` becomes a preference,
 //! the lower RMSE winning ([`preference_pairs`]); near-ties are dropped, as in RoboMonkey. The
 //! SGAR annotations of the step and of each candidate come from `verispace_sim::annotate`.
-//! With `--dagger-share` the replay executes the base policy's greedy action on a share of the
-//! steps, so the examples also cover the states the policy drives into.
+//! With `--dagger-share` the replay executes the base policy's action (greedy, or sampled at
+//! `--dagger-temperature`) on a share of the steps, so the examples also cover the states the
+//! policy drives into; with `--dagger-verifier` that action is a trained verifier's pick among
+//! `--dagger-k` samples, so they cover the states that verifier drives into.
 //!
 //! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
 //! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the
@@ -42,7 +44,7 @@ use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use verispace_common::action::ACTION_DIM;
-use verispace_common::{Action, Observation};
+use verispace_common::{Action, Limits, Observation};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy};
 use verispace_sim::{annotate, EnvConfig, Task};
@@ -52,7 +54,7 @@ use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
 use verispace_verifier::model::scene::Aggregation;
 use verispace_verifier::model::verispace::{ModelConfig, VeriSpace, TRAINED};
 
-use crate::collect::{run_expert, Dagger};
+use crate::collect::{run_expert, Chooser, Dagger};
 use crate::progress::{bar, warmup_lr, RunningMeans};
 
 /// Seed of each task's first validation episode: far from the training seeds, which count up
@@ -179,6 +181,17 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub dagger_temperature: f32,
+    /// A verifier checkpoint that picks the policy's action on the replayed steps it drives,
+    /// among `--dagger-k` samples at `--dagger-temperature`: the replay then reaches the
+    /// states that verifier drives into, where the verifier trained here will have to choose
+    /// (iterated DAgger, with the current verifier as the learner).
+    #[arg(long)]
+    #[serde(default)]
+    pub dagger_verifier: Option<PathBuf>,
+    /// Samples the `--dagger-verifier` chooses among.
+    #[arg(long, default_value_t = 8)]
+    #[serde(default = "default_dagger_k")]
+    pub dagger_k: usize,
     /// Optimiser steps in all (a resumed run counts the steps already done).
     #[arg(long, default_value_t = 1500)]
     pub steps: usize,
@@ -245,6 +258,11 @@ pub struct TrainOptions {
 
 fn one() -> usize {
     1
+}
+
+/// The `--dagger-k` of checkpoints trained before it existed (which never read it).
+fn default_dagger_k() -> usize {
+    8
 }
 
 /// What training measured.
@@ -585,6 +603,23 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         options.dagger_share
     );
     crate::collect::check_dagger_temperature(options.dagger_temperature)?;
+    if options.dagger_verifier.is_some() {
+        anyhow::ensure!(
+            options.dagger_share > 0.0,
+            "--dagger-verifier chooses the policy's action on the replayed steps it drives: \
+             set --dagger-share above 0"
+        );
+        anyhow::ensure!(
+            options.dagger_temperature > 0.0,
+            "--dagger-verifier needs --dagger-temperature above 0 (greedy samples are all one action)"
+        );
+        anyhow::ensure!(
+            (1..=Limits::default().max_k as usize).contains(&options.dagger_k),
+            "--dagger-k must be within 1..={}, got {}",
+            Limits::default().max_k,
+            options.dagger_k
+        );
+    }
     anyhow::ensure!(
         options.error_aux.is_finite() && options.error_aux >= 0.0,
         "--error-aux must be a finite weight of at least 0, got {}",
@@ -603,6 +638,15 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         })?,
         share: options.dagger_share,
         temperature: options.dagger_temperature,
+        chooser: match &options.dagger_verifier {
+            Some(dir) => Some(Chooser {
+                verifier: checkpoint::load(dir, &device).with_context(|| {
+                    format!("loading the --dagger-verifier from {}", dir.display())
+                })?,
+                k: options.dagger_k,
+            }),
+            None => None,
+        },
     };
     let policy = &replay.policy;
     let dagger = (replay.share > 0.0).then_some(&replay);

@@ -81,6 +81,7 @@ fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
         policy,
         share: 1.0,
         temperature: 0.0,
+        chooser: None,
     };
     let demo = demonstrate(Task::Carrot, 3, 0.0, Some(&dagger), &EnvConfig::default())
         .unwrap()

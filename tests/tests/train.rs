@@ -1,10 +1,12 @@
 //! `verispace train` on one short demonstration with a random tiny base policy: preference
 //! pairs are built, the verifier starts from the policy's weights, checkpoints load and
-//! score, `--resume` continues, and the ablation flag changes the trained model.
+//! score, `--resume` continues, the ablation flag changes the trained model, and the replay
+//! can be driven by the policy or by a trained verifier choosing among its samples.
 
 use candle_core::Device;
+use verispace_cli::collect::{demonstrate, Chooser, Dagger};
 use verispace_cli::train::{train, ModelVariant, TrainOptions};
-use verispace_sim::Task;
+use verispace_sim::{EnvConfig, Task};
 use verispace_tests::fixtures::random_policy_checkpoint;
 use verispace_verifier::model::{checkpoint, prompt::Reasoning};
 
@@ -35,6 +37,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         noise: 0.005,
         dagger_share: 0.0,
         dagger_temperature: 0.0,
+        dagger_verifier: None,
+        dagger_k: 8,
         steps: 3,
         batch: 2,
         lr: 1e-3,
@@ -139,6 +143,58 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.dagger_temperature = 1.0;
     let report = train(&options).unwrap();
     assert!(report.train_timesteps > 0);
+    // A trained verifier (the first run's) choosing among the policy's samples drives the
+    // replay instead.
+    options.dagger_verifier = Some(root.join("verispace"));
+    options.dagger_k = 3;
+    let report = train(&options).unwrap();
+    assert!(report.train_timesteps > 0 && report.val_timesteps > 0);
+    // Choosing among one sample is executing that sample; among three, the verifier's pick
+    // takes the robot elsewhere.
+    let replay = |chooser: Option<Chooser>| {
+        let dagger = Dagger {
+            policy: verispace_nn::policy::load_checkpoint(&policy_dir, &Device::Cpu).unwrap(),
+            share: 1.0,
+            temperature: 1.0,
+            chooser,
+        };
+        demonstrate(Task::Carrot, 0, 0.0, Some(&dagger), &EnvConfig::default())
+            .unwrap()
+            .expect("DAgger episodes are kept")
+    };
+    let chooser = |k| {
+        Some(Chooser {
+            verifier: checkpoint::load(&root.join("verispace"), &Device::Cpu).unwrap(),
+            k,
+        })
+    };
+    let (sampled, one, three) = (replay(None), replay(chooser(1)), replay(chooser(3)));
+    assert!(
+        sampled.rgb == one.rgb,
+        "one sample: the verifier has no choice"
+    );
+    assert!(
+        sampled.rgb != three.rgb,
+        "three samples: the verifier chose"
+    );
+    for (change, flag) in [
+        (
+            (|o: &mut TrainOptions| o.dagger_k = 0) as fn(&mut TrainOptions),
+            "--dagger-k",
+        ),
+        (|o| o.dagger_temperature = 0.0, "--dagger-temperature"),
+        (|o| o.dagger_share = 0.0, "--dagger-share"),
+        (
+            |o| o.dagger_verifier = Some("no-such-checkpoint".into()),
+            "--dagger-verifier",
+        ),
+    ] {
+        let mut bad = options.clone();
+        change(&mut bad);
+        let refused = format!("{:#}", train(&bad).unwrap_err());
+        assert!(refused.contains(flag), "{refused}");
+    }
+    options.dagger_verifier = None;
     options.dagger_temperature = -1.0;
     let refused = train(&options).unwrap_err().to_string();
     assert!(refused.contains("--dagger-temperature"), "{refused}");

@@ -97,8 +97,8 @@ pub struct EvalOptions {
     /// whose method, task, variant, k and episode count match one of them is taken from it
     /// instead of being run again, and shows in the tables, the JSON and the plot as measured
     /// there. The files must come from the same checkpoints and `--temperature`, which the
-    /// cells do not record; the seeds are fixed, so such a cell would measure the same
-    /// successes again.
+    /// cells do not record; with the seeds and sampling streams fixed, running such a cell
+    /// again would run the same episodes.
     #[arg(long, value_delimiter = ',')]
     pub reuse: Vec<PathBuf>,
     /// Show a progress bar on stderr.

@@ -71,16 +71,20 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     let png = std::fs::read(root.join("k-scaling.png")).unwrap();
     assert_eq!(&png[..4], b"\x89PNG");
 
+    // The same options, writing nothing.
+    let quiet = EvalOptions {
+        json: None,
+        markdown: None,
+        plot: None,
+        ..options.clone()
+    };
     // With the JSON to reuse, every cell is taken from it: nothing runs, so no verifier is
     // loaded, and the cells are the ones measured.
     let no_models = root.join("no-models");
     let reused = eval(&EvalOptions {
         models: no_models.clone(),
         reuse: vec![root.join("eval.json")],
-        json: None,
-        markdown: None,
-        plot: None,
-        ..options.clone()
+        ..quiet.clone()
     })
     .unwrap();
     assert_eq!(reused.cells, report.cells);
@@ -92,10 +96,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
             reuse: vec![root.join("eval.json")],
             ks,
             episodes,
-            json: None,
-            markdown: None,
-            plot: None,
-            ..options.clone()
+            ..quiet.clone()
         })
         .unwrap_err();
         assert!(
@@ -106,10 +107,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],
-        json: None,
-        markdown: None,
-        plot: None,
-        ..options.clone()
+        ..quiet.clone()
     })
     .unwrap_err();
     assert!(
@@ -120,10 +118,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     // A table whose checkpoint is missing is refused, naming it.
     let err = eval(&EvalOptions {
         tables: vec![Table::Ablations],
-        json: None,
-        markdown: None,
-        plot: None,
-        ..options
+        ..quiet
     })
     .unwrap_err();
     assert!(format!("{err:#}").contains("verispace-no-d3se"), "{err:#}");

@@ -613,12 +613,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             options.dagger_temperature > 0.0,
             "--dagger-verifier needs --dagger-temperature above 0 (greedy samples are all one action)"
         );
-        anyhow::ensure!(
-            (1..=Limits::default().max_k as usize).contains(&options.dagger_k),
-            "--dagger-k must be within 1..={}, got {}",
-            Limits::default().max_k,
-            options.dagger_k
-        );
+        // The fabric's own bounds on k, as `check_dagger_temperature` uses its temperature's.
+        let k = u32::try_from(options.dagger_k).unwrap_or(u32::MAX);
+        verispace_common::validate::check_k(k, &Limits::default())
+            .map_err(|e| anyhow::anyhow!("--dagger-k: {e}"))?;
     }
     anyhow::ensure!(
         options.error_aux.is_finite() && options.error_aux >= 0.0,

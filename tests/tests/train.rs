@@ -149,8 +149,9 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.dagger_k = 3;
     let report = train(&options).unwrap();
     assert!(report.train_timesteps > 0 && report.val_timesteps > 0);
-    // Choosing among one sample is executing that sample; among three, the verifier's pick
-    // takes the robot elsewhere.
+    // Choosing among one sample is executing that sample, so the replay is the sampled one
+    // frame for frame; with three, `--dagger-k` is used (more samples are drawn, so the
+    // rollout differs whichever the verifier picks).
     let replay = |chooser: Option<Chooser>| {
         let dagger = Dagger {
             policy: verispace_nn::policy::load_checkpoint(&policy_dir, &Device::Cpu).unwrap(),
@@ -175,7 +176,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     );
     assert!(
         sampled.rgb != three.rgb,
-        "three samples: the verifier chose"
+        "three samples: --dagger-k is used"
     );
     for (change, flag) in [
         (

@@ -6,7 +6,9 @@
 //! the two things that decide a grasp: the gripper command (wrong, and of that, closed where
 //! the expert keeps it open) and the translation error. For the verifier's early closes with
 //! nothing held it also prints how far the end effector is from the source object.
-//! `cargo run --release -p verispace-cli --example selection_quality -- POLICY VERIFIER K TAU EPISODES`.
+//! With `GATE` = `greedy` (or `majority`) the verifier ranks only the candidates whose gripper
+//! command agrees with the greedy action's (or with most candidates'), the rest when none does.
+//! `cargo run --release -p verispace-cli --example selection_quality -- POLICY VERIFIER K TAU EPISODES [GATE]`.
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
@@ -46,8 +48,13 @@ impl Tally {
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     anyhow::ensure!(
-        args.len() == 6,
-        "usage: selection_quality POLICY VERIFIER K TAU EPISODES"
+        args.len() == 6 || args.len() == 7,
+        "usage: selection_quality POLICY VERIFIER K TAU EPISODES [none|greedy|majority]"
+    );
+    let gate = args.get(6).map(String::as_str).unwrap_or("none");
+    anyhow::ensure!(
+        ["none", "greedy", "majority"].contains(&gate),
+        "GATE is none, greedy or majority, not {gate}"
     );
     let device = candle_core::Device::Cpu;
     let policy = verispace_nn::policy::load_checkpoint(std::path::Path::new(&args[1]), &device)?;
@@ -98,7 +105,21 @@ fn main() -> anyhow::Result<()> {
                         .max_by(|&a, &b| (sign * v[a]).total_cmp(&(sign * v[b])))
                         .expect("k >= 1")
                 };
-                let chosen = argmax(&scores, 1.0);
+                let open = |a: &Action| a.0[GRIPPER] > 0.5;
+                let gate_open = match gate {
+                    "greedy" => Some(open(&greedy)),
+                    "majority" => Some(2 * candidates.iter().filter(|c| open(c)).count() > k),
+                    _ => None,
+                };
+                let gated: Vec<f32> = candidates
+                    .iter()
+                    .zip(&scores)
+                    .map(|(c, &s)| match gate_open {
+                        Some(g) if open(c) != g => s - 1e6,
+                        _ => s,
+                    })
+                    .collect();
+                let chosen = argmax(&gated, 1.0);
                 let privileged = ep.privileged();
                 if candidates[chosen].0[GRIPPER] <= 0.5
                     && e.0[GRIPPER] > 0.5

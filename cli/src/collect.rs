@@ -25,6 +25,7 @@ use std::path::PathBuf;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
+use verispace_common::selection::Selection;
 use verispace_common::Action;
 use verispace_dataset::{Demo, Writer};
 use verispace_nn::policy::BasePolicy;
@@ -195,7 +196,12 @@ pub fn run_expert(
                             .policy
                             .sample(&input, chooser.k, dagger.temperature, &mut rng)?;
                     let observation = episode.observation("dagger", &frame, 0);
-                    crate::eval::verifier_choice(&chooser.verifier, &observation, &candidates)?
+                    crate::eval::verifier_choice(
+                        &chooser.verifier,
+                        Selection::Argmax,
+                        &observation,
+                        &candidates,
+                    )?
                 }
                 None => dagger
                     .policy

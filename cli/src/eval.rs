@@ -23,6 +23,7 @@ use candle_core::Device;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
+use verispace_common::selection::{self, Selection};
 use verispace_common::{Action, Observation};
 use verispace_nn::policy::BasePolicy;
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
@@ -78,6 +79,11 @@ pub struct EvalOptions {
     /// Candidate sampling temperature of the verifier methods.
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
+    /// How the verifier methods choose from the scores: `argmax` (the paper's rule) or
+    /// `gripper-majority` (the highest score among the candidates whose gripper command most
+    /// candidates give). Cells of a rule other than the argmax carry it in their method name.
+    #[arg(long, default_value = "argmax")]
+    pub selection: Selection,
     /// Candidate counts of the k-scaling table, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
     pub ks: Vec<usize>,
@@ -129,20 +135,30 @@ pub struct Cell {
     pub p50_step_ms: f64,
 }
 
-/// A method: the policy alone, or the policy's `k` samples ranked by a verifier.
+/// A method: the policy alone, or the policy's `k` samples ranked by a verifier and chosen
+/// from by a selection rule.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Method {
     Base,
-    Verifier(ModelVariant),
+    Verifier(ModelVariant, Selection),
 }
 
 impl Method {
+    /// The name cells and tables carry: the verifier's, with the selection rule appended when
+    /// it is not the argmax (`verispace+gripper-majority`).
     pub fn name(self) -> String {
-        match self {
-            Method::Base => "base".into(),
-            Method::Verifier(ModelVariant::Verispace) => "verispace".into(),
-            Method::Verifier(ModelVariant::NoDepth) => "robomonkey".into(),
-            Method::Verifier(v) => format!("verispace-{}", v.slug()),
+        let (variant, selection) = match self {
+            Method::Base => return "base".into(),
+            Method::Verifier(variant, selection) => (variant, selection),
+        };
+        let verifier = match variant {
+            ModelVariant::Verispace => "verispace".into(),
+            ModelVariant::NoDepth => "robomonkey".into(),
+            v => format!("verispace-{}", v.slug()),
+        };
+        match selection {
+            Selection::Argmax => verifier,
+            rule => format!("{verifier}+{rule}"),
         }
     }
 
@@ -150,8 +166,8 @@ impl Method {
     pub fn checkpoint(self, models: &Path) -> Option<PathBuf> {
         match self {
             Method::Base => None,
-            Method::Verifier(ModelVariant::Verispace) => Some(models.join("verispace")),
-            Method::Verifier(v) => Some(models.join(format!("verispace-{}", v.slug()))),
+            Method::Verifier(ModelVariant::Verispace, _) => Some(models.join("verispace")),
+            Method::Verifier(v, _) => Some(models.join(format!("verispace-{}", v.slug()))),
         }
     }
 }
@@ -174,13 +190,14 @@ pub struct EpisodeResult {
     pub step_ms: Vec<f64>,
 }
 
-/// Runs one episode of `task` under `variant` from `seed`, choosing each action with
-/// `verifier` over `k` samples at `temperature`, or greedily with the policy alone.
+/// Runs one episode of `task` under `variant` from `seed`, choosing each action from `k`
+/// samples at `temperature` with a verifier and a selection rule, or greedily with the policy
+/// alone when `verifier` is `None`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     env: &EnvConfig,
     policy: &BasePolicy,
-    verifier: Option<&VeriSpace>,
+    verifier: Option<(&VeriSpace, Selection)>,
     k: usize,
     temperature: f32,
     task: Task,
@@ -196,9 +213,9 @@ pub fn run_episode(
         let started = Instant::now();
         let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
         let action: Action = match (verifier, observation) {
-            (Some(verifier), Some(observation)) => {
+            (Some((verifier, selection)), Some(observation)) => {
                 let candidates = policy.sample(&input, k, temperature, rng)?;
-                verifier_choice(verifier, &observation, &candidates)?
+                verifier_choice(verifier, selection, &observation, &candidates)?
             }
             _ => policy.sample(&input, 1, 0.0, rng)?[0],
         };
@@ -211,19 +228,21 @@ pub fn run_episode(
     })
 }
 
-/// The candidate `verifier` scores highest for `observation`.
+/// The candidate that `selection` chooses from `verifier`'s scores for `observation`.
 pub fn verifier_choice(
     verifier: &VeriSpace,
+    selection: Selection,
     observation: &Observation,
     candidates: &[Action],
 ) -> anyhow::Result<Action> {
     let prefix = verifier.encode_prefix(observation)?;
-    let scores = verifier.score(&prefix, candidates)?.scores;
-    let best = scores
-        .iter()
-        .enumerate()
-        .max_by(|a, b| a.1.total_cmp(b.1))
-        .map(|(i, _)| i)
+    let scores: Vec<Option<f32>> = verifier
+        .score(&prefix, candidates)?
+        .scores
+        .into_iter()
+        .map(Some)
+        .collect();
+    let best = selection::select(selection, candidates, &scores)
         .context("the verifier returned no score")?;
     Ok(candidates[best])
 }
@@ -280,28 +299,29 @@ fn median(mut xs: Vec<f64>) -> f64 {
 /// The cells each table needs, as `(method, variant, k)`.
 fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
     use ModelVariant::*;
+    let verifier = |variant| Method::Verifier(variant, options.selection);
     let mut out = Vec::new();
     for table in &options.tables {
         match table {
             Table::Main => {
                 out.push((*table, Method::Base, Variant::Nominal, 1));
-                out.push((*table, Method::Verifier(NoDepth), Variant::Nominal, 8));
-                out.push((*table, Method::Verifier(Verispace), Variant::Nominal, 8));
+                out.push((*table, verifier(NoDepth), Variant::Nominal, 8));
+                out.push((*table, verifier(Verispace), Variant::Nominal, 8));
             }
             Table::KScaling => {
                 for &k in &options.ks {
-                    out.push((*table, Method::Verifier(Verispace), Variant::Nominal, k));
+                    out.push((*table, verifier(Verispace), Variant::Nominal, k));
                 }
             }
             Table::Ablations => {
                 for v in [Verispace, NoDepth, NoD3se, Fps, Voxel, NoSgar] {
-                    out.push((*table, Method::Verifier(v), Variant::Nominal, 8));
+                    out.push((*table, verifier(v), Variant::Nominal, 8));
                 }
             }
             Table::Ood => {
                 for variant in Variant::ALL {
                     out.push((*table, Method::Base, variant, 1));
-                    out.push((*table, Method::Verifier(Verispace), variant, 8));
+                    out.push((*table, verifier(Verispace), variant, 8));
                 }
             }
         }
@@ -405,7 +425,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                 let r = run_episode(
                     &EnvConfig::default(),
                     &policy,
-                    verifiers.get(method),
+                    verifiers.get(method).map(|v| (v, options.selection)),
                     *k,
                     options.temperature,
                     *task,
@@ -613,6 +633,7 @@ mod tests {
             policy: "p".into(),
             models: "models".into(),
             temperature: 1.0,
+            selection: Selection::Argmax,
             ks: vec![1, 2, 4, 8, 16, 32],
             workers: 1,
             json: None,
@@ -626,11 +647,16 @@ mod tests {
         assert!(plan
             .iter()
             .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));
+        let no_depth = |rule| Method::Verifier(ModelVariant::NoDepth, rule);
         assert_eq!(
-            Method::Verifier(ModelVariant::NoDepth).checkpoint(Path::new("models")),
+            no_depth(Selection::GripperMajority).checkpoint(Path::new("models")),
             Some(PathBuf::from("models/verispace-no-depth"))
         );
-        assert_eq!(Method::Verifier(ModelVariant::NoDepth).name(), "robomonkey");
+        assert_eq!(no_depth(Selection::Argmax).name(), "robomonkey");
+        assert_eq!(
+            no_depth(Selection::GripperMajority).name(),
+            "robomonkey+gripper-majority"
+        );
         assert_eq!(Method::Base.checkpoint(Path::new("m")), None);
     }
 }

@@ -9,6 +9,8 @@
 //!   `docs/protocol.md`), including the action message and the [`protocol::DecisionRecord`].
 //! - [`internal`]: the bincode messages that only VeriSpace processes exchange.
 //! - [`keys`]: every zenoh key expression; nothing else formats a key.
+//! - [`selection`]: the rule that picks the executed candidate from the scores, shared by the
+//!   coordinator and the offline evaluation.
 //! - [`observation_cache`]: the per-observation work cache that lets sampler and verifier
 //!   replicas start on an observation as soon as the robot publishes it.
 //! - [`config`], [`net`] and [`telemetry`]: process plumbing (configuration files with overrides,
@@ -22,6 +24,7 @@ pub mod net;
 pub mod observation;
 pub mod observation_cache;
 pub mod protocol;
+pub mod selection;
 pub mod telemetry;
 pub mod validate;
 

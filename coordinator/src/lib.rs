@@ -35,6 +35,7 @@ use verispace_common::net::ZenohSettings;
 use verispace_common::protocol::{
     self, ActionMsg, DecisionRecord, Rejection, StageTimings, StepFlags, PROTOCOL_VERSION,
 };
+use verispace_common::selection::{self, Selection};
 use verispace_common::{keys, telemetry, validate, Action, Limits, Observation};
 
 use dispatch::{AttemptError, DispatchPolicy, ScoreTransport};
@@ -88,6 +89,10 @@ pub struct Config {
     pub min_attempt_ms: u64,
     /// What to send when nothing was scored in time.
     pub fallback: Fallback,
+    /// How the scores choose the action: `argmax` (the paper's rule) or `gripper-majority`
+    /// (the highest score among the candidates that give the gripper command most candidates
+    /// give).
+    pub selection: Selection,
     /// Raw observations kept per robot for replicas and samplers that missed them.
     pub store_steps: usize,
 }
@@ -106,6 +111,7 @@ impl Default for Config {
             replica_share: 0.5,
             min_attempt_ms: 5,
             fallback: Fallback::Hold,
+            selection: Selection::Argmax,
             store_steps: 8,
         }
     }
@@ -579,17 +585,9 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
         .observe(verify_time.as_secs_f64());
 
     let t2 = Instant::now();
-    let best = record
-        .scores
-        .iter()
-        .enumerate()
-        .filter_map(|(i, s)| s.map(|s| (i, s)))
-        .fold(None, |best: Option<(usize, f32)>, (i, s)| match best {
-            Some((_, b)) if b >= s => best,
-            _ => Some((i, s)),
-        });
+    let best = selection::select(config.selection, &candidates, &record.scores);
     let action = match best {
-        Some((i, _)) => {
+        Some(i) => {
             let scored = record.scores.iter().filter(|s| s.is_some()).count();
             if scored < k {
                 record.flags.degraded = true;

@@ -53,6 +53,8 @@ impl Scorer for ReferenceScorer {
 }
 
 /// The `i`-th of a step's scripted candidates: distinct for every `i` (dy grows with `i`).
+/// One in three closes the gripper, so a selection by the gripper's majority has a minority
+/// to leave out.
 pub fn scripted_candidate(step: u64, i: usize) -> Action {
     let phase = ((step as f32) * 0.37 + (i as f32) * 0.618).fract();
     Action([
@@ -62,7 +64,7 @@ pub fn scripted_candidate(step: u64, i: usize) -> Action {
         0.0,
         0.0,
         0.0,
-        1.0,
+        if i % 3 == 1 { 0.0 } else { 1.0 },
     ])
 }
 

@@ -1,11 +1,13 @@
 //! End to end over real processes: a test robot publishes observations and checks that each
 //! action is the argmax of the scores reported in its decision record, and that those scores
-//! are the scoring double's own. Covers k = 1, 8, 32 with 1 and 3 replicas, and the real
-//! sampler in front of an OpenVLA REST server. Costs about 20 s.
+//! are the scoring double's own. Covers k = 1, 8, 32 with 1 and 3 replicas, the
+//! gripper-majority selection, and the real sampler in front of an OpenVLA REST server. Costs
+//! about 25 s.
 
 use std::collections::HashSet;
 use std::time::Duration;
 
+use verispace_common::selection::{self, gripper_open, Selection};
 use verispace_common::Action;
 use verispace_tests::doubles::{reference_score, scripted_candidate, FakeOpenVla};
 use verispace_tests::harness::{self, test_observation, Fabric, Spawned, TestRobot};
@@ -97,6 +99,42 @@ async fn k32_one_replica() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k32_three_replicas() {
     run_case(32, 3).await;
+}
+
+/// With `selection = "gripper-majority"` the coordinator executes the best-scored candidate
+/// among those whose gripper command most candidates give: where the argmax closes the gripper
+/// against the majority's open, another candidate is sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gripper_majority_selection() {
+    let mut fabric = Fabric::new().await;
+    fabric.start_test_sampler("sampler-a", 1.0).await;
+    fabric.start_test_replica("replica-0", 1.0, 0.2).await;
+    fabric
+        .start_coordinator(&["k=8", r#"selection="gripper-majority""#])
+        .await;
+    fabric.wait_coordinator().await;
+    let robot = TestRobot::new(&fabric.router.session, "arm-1").await;
+    let first = robot.first_step(0, Duration::from_secs(20)).await;
+    let mut overruled = 0;
+    for step in first..first + 20 {
+        let obs = test_observation("arm-1", step, 224, 224);
+        let (action, record) = robot.step(&obs, Duration::from_secs(5)).await.unwrap();
+        assert!(action.verified && !record.flags.degraded, "{record:?}");
+        let candidates: Vec<Action> = record.candidates.iter().map(|c| Action(*c)).collect();
+        // Five of the eight scripted candidates are open.
+        let chosen = record.chosen.expect("a verified step has a choice") as usize;
+        assert!(gripper_open(&candidates[chosen]), "{record:?}");
+        assert_eq!(
+            Some(chosen),
+            selection::select(Selection::GripperMajority, &candidates, &record.scores)
+        );
+        let argmax = harness::argmax(&record.scores);
+        if !gripper_open(&candidates[argmax]) {
+            assert_ne!(chosen, argmax);
+            overruled += 1;
+        }
+    }
+    assert!(overruled > 0, "the argmax was open on every step");
 }
 
 /// The product sampler binary against a fake OpenVLA REST server, with Gaussian augmentation.

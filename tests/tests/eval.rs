@@ -1,8 +1,9 @@
 //! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
 //! the documented fields, the Markdown has its tables, the plot is a PNG, and `--reuse` takes
-//! cells from that JSON instead of running them.
+//! cells from that JSON instead of running them, except those of another selection rule.
 
 use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
+use verispace_common::selection::Selection;
 use verispace_sim::Task;
 use verispace_tests::fixtures::{random_policy_checkpoint, random_verifier_checkpoint};
 
@@ -20,6 +21,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         policy: root.join("policy"),
         models: root.join("models"),
         temperature: 1.0,
+        selection: Selection::Argmax,
         ks: vec![1, 2],
         workers: 2,
         json: Some(root.join("eval.json")),
@@ -104,6 +106,25 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
             "{err:#}"
         );
     }
+    // Another selection rule names its cells after it, so only the base policy's cell (which
+    // has no rule) is reused and the verifier methods run.
+    let majority = eval(&EvalOptions {
+        tables: vec![Table::Main],
+        selection: Selection::GripperMajority,
+        reuse: vec![root.join("eval.json")],
+        ..quiet.clone()
+    })
+    .unwrap();
+    let methods: Vec<&str> = majority.cells.iter().map(|c| c.method.as_str()).collect();
+    assert_eq!(
+        methods,
+        [
+            "base",
+            "robomonkey+gripper-majority",
+            "verispace+gripper-majority"
+        ]
+    );
+    assert_eq!(majority.cells[0], report.cells[0]);
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

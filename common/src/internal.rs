@@ -8,7 +8,7 @@ use serde::{de::DeserializeOwned, Deserialize, Serialize};
 use crate::action::Action;
 
 /// Version of the internal format.
-pub const INTERNAL_VERSION: u16 = 1;
+pub const INTERNAL_VERSION: u16 = 2;
 
 /// Coordinator to sampler: propose `k` candidates for robot `robot`'s observation `step`.
 /// The sampler has the observation from the robot's own publication (or fetches it).
@@ -18,6 +18,25 @@ pub struct SampleRequest {
     pub step: u64,
     pub k: u32,
     pub temperature: f32,
+    /// When set, the sampler also publishes the reply's candidates as a [`CandidateSet`] with
+    /// this tag on [`crate::keys::candidates`], for the replicas the coordinator has already
+    /// given their shares (see [`PublishedShare`]).
+    pub publish_tag: Option<u64>,
+}
+
+/// Sampler to every replica, on [`crate::keys::candidates`]: the candidates it returned for
+/// robot `robot`'s step `step`, under the tag of the request, so that replicas holding a
+/// [`PublishedShare`] score them without a second hop through the coordinator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CandidateSet {
+    pub robot: String,
+    pub step: u64,
+    /// The request's `publish_tag`: tells this set apart from another coordinator's request
+    /// for the same step.
+    pub tag: u64,
+    pub candidates: Vec<Action>,
+    /// The reply's `skip_verification`: nobody will read the scores.
+    pub skip_verification: bool,
 }
 
 /// Sampler to coordinator.
@@ -42,7 +61,25 @@ pub struct IndexedAction {
 pub struct ScoreRequest {
     pub robot: String,
     pub step: u64,
+    /// The candidates to score; empty when `published` names them instead.
     pub candidates: Vec<IndexedAction>,
+    /// Candidates `start..end` of the [`CandidateSet`] the sampler will publish: sent when the
+    /// step starts, before the candidates exist.
+    pub published: Option<PublishedShare>,
+}
+
+/// A replica's share of a candidate set not yet published.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PublishedShare {
+    /// The set's tag ([`SampleRequest::publish_tag`]).
+    pub tag: u64,
+    /// The first index of the share.
+    pub start: u32,
+    /// One past the last index of the share.
+    pub end: u32,
+    /// How long the replica should wait for the set, in milliseconds: the time left in the
+    /// step.
+    pub wait_ms: u32,
 }
 
 /// Replica to coordinator.

@@ -32,6 +32,14 @@ pub fn robot_of(key: &str) -> Option<&str> {
     chunk_after(key, &[ROOT, "robot"])
 }
 
+/// Sampler -> replicas: the candidate sets a coordinator asked to be published, for one robot
+/// (internal bincode, not part of the robot-facing protocol).
+pub fn candidates(robot: &str) -> String {
+    format!("{ROOT}/candidates/{robot}")
+}
+/// Matches every robot's candidate sets.
+pub const ALL_CANDIDATES: &str = "verispace/candidates/*";
+
 /// A sampler's queryable.
 pub fn sampler(sampler: &str) -> String {
     format!("{ROOT}/sampler/{sampler}/sample")

@@ -1,6 +1,10 @@
 //! Splitting a step's candidates across the live replicas and collecting their scores under
 //! the step deadline, re-dispatching a subset whose replica fails or runs out of its share.
 //!
+//! The first attempt at each subset can be sent when the step starts ([`send_shares`]),
+//! naming its index range of the set the sampler will publish, so the candidates reach the
+//! replicas straight from the sampler; re-dispatches carry the candidates themselves.
+//!
 //! The transport is a trait so the policy here can be tested without a network.
 
 use std::collections::{HashMap, HashSet};
@@ -8,8 +12,9 @@ use std::time::Duration;
 
 use futures::future::BoxFuture;
 use futures::stream::{FuturesUnordered, StreamExt};
+use futures::FutureExt;
 use tokio::time::Instant;
-use verispace_common::internal::{IndexedAction, ScoreReply, ScoreRequest};
+use verispace_common::internal::{IndexedAction, PublishedShare, ScoreReply, ScoreRequest};
 use verispace_common::Action;
 
 /// How one attempt at scoring a subset failed.
@@ -59,6 +64,68 @@ pub struct Verified {
     pub scored_by: Vec<Option<String>>,
     pub reasoning: Vec<Option<String>>,
     pub attempts: Vec<Attempt>,
+    /// Whether the first attempts were the [`EarlyShares`] given to `verify`.
+    pub early_shares_used: bool,
+}
+
+/// Score requests sent when a step started, before its candidates existed: one per subset of
+/// [`split`], each naming its range of the set the sampler publishes, in flight.
+pub struct EarlyShares {
+    k: usize,
+    shares: Vec<(String, InFlight)>,
+}
+
+/// A spawned score request, cancelled when dropped unread.
+struct InFlight(tokio::task::JoinHandle<Result<ScoreReply, AttemptError>>);
+
+impl Drop for InFlight {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Sends each replica of `replicas` (the step's snapshot) its share of the `k` candidates the
+/// sampler will publish under `tag`, split and assigned exactly as [`verify`] will split and
+/// assign them, so that `verify` can take these requests as its first attempts.
+#[allow(clippy::too_many_arguments)]
+pub fn send_shares(
+    transport: &dyn ScoreTransport,
+    replicas: &[String],
+    robot: &str,
+    step: u64,
+    k: usize,
+    tag: u64,
+    deadline: Instant,
+    rotation: usize,
+    policy: DispatchPolicy,
+) -> EarlyShares {
+    let wait = deadline.saturating_duration_since(Instant::now());
+    let shares = if replicas.is_empty() {
+        Vec::new()
+    } else {
+        split(k, replicas.len(), policy.subset_size)
+    };
+    let shares = shares
+        .into_iter()
+        .enumerate()
+        .map(|(s, range)| {
+            let replica = replicas[(s + rotation) % replicas.len()].clone();
+            let request = ScoreRequest {
+                robot: robot.to_string(),
+                step,
+                candidates: Vec::new(),
+                published: Some(PublishedShare {
+                    tag,
+                    start: range.start as u32,
+                    end: range.end as u32,
+                    wait_ms: wait.as_millis().min(u32::MAX as u128) as u32,
+                }),
+            };
+            let reply = tokio::spawn(transport.score(&replica, request, wait));
+            (replica, InFlight(reply))
+        })
+        .collect();
+    EarlyShares { k, shares }
 }
 
 impl Verified {
@@ -86,7 +153,10 @@ pub fn split(k: usize, replicas: usize, subset_size: usize) -> Vec<std::ops::Ran
 
 /// Scores `candidates` on `replicas` (a snapshot of the live set), re-dispatching failed
 /// subsets to replicas from `live_now` until `deadline`. Subsets go to replicas round-robin
-/// starting at `rotation`, so consecutive steps spread the load.
+/// starting at `rotation`, so consecutive steps spread the load. `early`, sent for this step
+/// with the same replicas and rotation, provides the first attempts when the sampler returned
+/// the `k` it was sent for; otherwise it is dropped and the subsets are sent here.
+#[allow(clippy::too_many_arguments)]
 pub async fn verify(
     transport: &dyn ScoreTransport,
     replicas: &[String],
@@ -97,6 +167,7 @@ pub async fn verify(
     deadline: Instant,
     rotation: usize,
     policy: DispatchPolicy,
+    early: Option<EarlyShares>,
 ) -> Verified {
     let k = candidates.len();
     let mut out = Verified {
@@ -104,6 +175,7 @@ pub async fn verify(
         scored_by: vec![None; k],
         reasoning: vec![None; k],
         attempts: Vec::new(),
+        early_shares_used: false,
     };
     if replicas.is_empty() || k == 0 {
         return out;
@@ -113,37 +185,65 @@ pub async fn verify(
     let mut failed: HashSet<String> = HashSet::new();
     let mut pending = FuturesUnordered::new();
 
-    let launch =
-        |subset: usize, replica: String, redispatch: bool, pending: &mut FuturesUnordered<_>| {
-            let left = deadline.saturating_duration_since(Instant::now());
-            let share = left.mul_f32(policy.replica_share.clamp(0.05, 1.0));
-            let timeout = share.max(policy.min_attempt).min(left);
-            let request = ScoreRequest {
-                robot: robot.to_string(),
-                step,
-                candidates: subsets[subset]
-                    .clone()
-                    .map(|i| IndexedAction {
-                        index: i as u32,
-                        action: candidates[i],
-                    })
-                    .collect(),
-            };
-            let fut = transport.score(&replica, request, timeout);
-            let started = Instant::now();
-            pending.push(async move {
-                let r = match tokio::time::timeout(timeout, fut).await {
-                    Ok(r) => r,
-                    Err(_) => Err(AttemptError::Timeout),
+    let launch = |subset: usize,
+                  replica: String,
+                  redispatch: bool,
+                  sent: Option<InFlight>,
+                  pending: &mut FuturesUnordered<_>| {
+        let left = deadline.saturating_duration_since(Instant::now());
+        let share = left.mul_f32(policy.replica_share.clamp(0.05, 1.0));
+        let timeout = share.max(policy.min_attempt).min(left);
+        let fut = match sent {
+            // The attempt's share of the deadline starts now, as for a request sent now.
+            Some(mut in_flight) => async move {
+                (&mut in_flight.0)
+                    .await
+                    .unwrap_or_else(|e| Err(AttemptError::Failed(e.to_string())))
+            }
+            .boxed(),
+            None => {
+                let request = ScoreRequest {
+                    robot: robot.to_string(),
+                    step,
+                    candidates: subsets[subset]
+                        .clone()
+                        .map(|i| IndexedAction {
+                            index: i as u32,
+                            action: candidates[i],
+                        })
+                        .collect(),
+                    published: None,
                 };
-                (subset, replica, redispatch, started.elapsed(), r)
-            });
+                transport.score(&replica, request, timeout)
+            }
         };
+        let started = Instant::now();
+        pending.push(async move {
+            let r = match tokio::time::timeout(timeout, fut).await {
+                Ok(r) => r,
+                Err(_) => Err(AttemptError::Timeout),
+            };
+            (subset, replica, redispatch, started.elapsed(), r)
+        });
+    };
 
+    let mut sent: Vec<Option<InFlight>> = match early {
+        Some(e)
+            if e.k == k
+                && e.shares.len() == subsets.len()
+                && e.shares.iter().enumerate().all(|(s, (replica, _))| {
+                    *replica == replicas[(s + rotation) % replicas.len()]
+                }) =>
+        {
+            out.early_shares_used = true;
+            e.shares.into_iter().map(|(_, f)| Some(f)).collect()
+        }
+        _ => subsets.iter().map(|_| None).collect(),
+    };
     for s in 0..subsets.len() {
         let replica = replicas[(s + rotation) % replicas.len()].clone();
         *in_flight.entry(replica.clone()).or_default() += 1;
-        launch(s, replica, false, &mut pending);
+        launch(s, replica, false, sent[s].take(), &mut pending);
     }
 
     loop {
@@ -210,7 +310,7 @@ pub async fn verify(
                     .min_by_key(|r| (in_flight.get(r).copied().unwrap_or(0), r.clone()));
                 if let Some(next) = next {
                     *in_flight.entry(next.clone()).or_default() += 1;
-                    launch(subset, next, true, &mut pending);
+                    launch(subset, next, true, None, &mut pending);
                 }
             }
         }
@@ -224,7 +324,6 @@ pub async fn verify(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use futures::FutureExt;
     use std::sync::Mutex;
 
     #[test]
@@ -236,8 +335,9 @@ mod tests {
         assert!(split(0, 4, 0).is_empty());
     }
 
-    /// Scores each candidate by its first component; replica "bad" always fails, replica
-    /// "slow" never answers.
+    /// Scores each candidate by its first component (a published share's candidate `i` by
+    /// `i`, as [`cands`] makes them); replica "bad" always fails, replica "slow" never
+    /// answers.
     struct Scripted {
         calls: Mutex<Vec<String>>,
     }
@@ -256,7 +356,10 @@ mod tests {
                     "slow" => futures::future::pending().await,
                     _ => Ok(ScoreReply {
                         replica,
-                        scores: req.candidates.iter().map(|c| c.action.0[0]).collect(),
+                        scores: match req.published {
+                            Some(share) => (share.start..share.end).map(|i| i as f32).collect(),
+                            None => req.candidates.iter().map(|c| c.action.0[0]).collect(),
+                        },
                         reasoning: None,
                         scene_wait_ms: 0.0,
                         score_ms: 0.0,
@@ -304,6 +407,7 @@ mod tests {
             deadline,
             0,
             POLICY,
+            None,
         )
         .await;
         assert_eq!(v.scored(), 9, "{v:?}");
@@ -335,6 +439,7 @@ mod tests {
             deadline,
             0,
             POLICY,
+            None,
         )
         .await;
         assert_eq!(v.scored(), 0);
@@ -343,5 +448,43 @@ mod tests {
             1,
             "a failed replica is not retried in the same step"
         );
+    }
+
+    #[tokio::test]
+    async fn early_shares_are_the_first_attempts_when_k_matches() {
+        let replicas: Vec<String> = ["a", "bad", "c"].iter().map(|s| s.to_string()).collect();
+        let live = {
+            let r = replicas.clone();
+            move || r.clone()
+        };
+        for (sampled, used) in [(8, true), (6, false)] {
+            let t = Scripted {
+                calls: Mutex::new(vec![]),
+            };
+            let deadline = Instant::now() + Duration::from_millis(400);
+            let early = send_shares(&t, &replicas, "arm", 1, 8, 42, deadline, 1, POLICY);
+            let v = verify(
+                &t,
+                &replicas,
+                &live,
+                "arm",
+                1,
+                &cands(sampled),
+                deadline,
+                1,
+                POLICY,
+                Some(early),
+            )
+            .await;
+            assert_eq!(v.early_shares_used, used);
+            assert_eq!(v.scored(), sampled, "{v:?}");
+            assert_eq!(v.scores[5], Some(5.0));
+            // Used: three shares, the failed one re-dispatched. Dropped (the sampler gave six
+            // candidates, not eight): three shares and three subsets sent anew, plus the
+            // re-dispatch.
+            let calls = t.calls.lock().unwrap().len();
+            assert_eq!(calls, if used { 4 } else { 7 }, "{:?}", t.calls);
+            assert_eq!(v.attempts.iter().filter(|a| a.redispatch).count(), 1);
+        }
     }
 }

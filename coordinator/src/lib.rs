@@ -13,7 +13,7 @@ pub mod metrics;
 
 use std::collections::{HashMap, VecDeque};
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -89,6 +89,11 @@ pub struct Config {
     pub min_attempt_ms: u64,
     /// What to send when nothing was scored in time.
     pub fallback: Fallback,
+    /// Send each live replica its share of the step's candidates when the step starts, as an
+    /// index range of the set the sampler publishes, so the candidates reach the replicas in
+    /// one hop from the sampler instead of two through the coordinator. A share whose replica
+    /// fails is re-dispatched with the candidates themselves, as without it.
+    pub early_shares: bool,
     /// How the scores choose the action: `argmax` (the paper's rule) or `gripper-majority`
     /// (the highest score among the candidates that give the gripper command most candidates
     /// give).
@@ -111,6 +116,7 @@ impl Default for Config {
             replica_share: 0.5,
             min_attempt_ms: 5,
             fallback: Fallback::Hold,
+            early_shares: true,
             selection: Selection::Argmax,
             store_steps: 8,
         }
@@ -177,6 +183,9 @@ struct Shared {
     store: Mutex<HashMap<String, VecDeque<(u64, ZBytes)>>>,
     /// Round-robin position over samplers.
     next_sampler: AtomicUsize,
+    /// The next candidate-set tag: random per coordinator, so that two coordinators' requests
+    /// for the same step publish sets that replicas tell apart.
+    next_tag: AtomicU64,
     queriers: Arc<Queriers>,
 }
 
@@ -246,6 +255,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
         samplers,
         store: Mutex::new(HashMap::new()),
         next_sampler: AtomicUsize::new(0),
+        next_tag: AtomicU64::new(random_u64()),
         queriers,
     });
     let store_queryable = session
@@ -490,7 +500,33 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
 
     let t0 = Instant::now();
     tracing::debug!("step started");
-    let sampled = sample(shared, obs, deadline).await;
+    // The replicas of this step, and how its candidates will be split among them, are fixed
+    // now, so the shares can be sent while the sampler samples.
+    let replicas = shared.replicas.snapshot();
+    let transport = ZenohTransport {
+        queriers: shared.queriers.clone(),
+    };
+    let policy = DispatchPolicy {
+        subset_size: config.subset_size as usize,
+        replica_share: config.replica_share,
+        min_attempt: Duration::from_millis(config.min_attempt_ms),
+    };
+    let rotation = obs.step as usize;
+    let tag = shared.next_tag.fetch_add(1, Ordering::Relaxed);
+    let early = (config.early_shares && !replicas.is_empty()).then(|| {
+        dispatch::send_shares(
+            &transport,
+            &replicas,
+            &obs.robot,
+            obs.step,
+            config.k as usize,
+            tag,
+            deadline,
+            rotation,
+            policy,
+        )
+    });
+    let sampled = sample(shared, obs, deadline, early.is_some().then_some(tag)).await;
     let sample_time = t0.elapsed();
     record.timings.sample_ms = ms(sample_time);
     shared
@@ -513,6 +549,17 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     record.scored_by = vec![None; k];
     record.reasoning = vec![None; k];
 
+    let count_early = |used: bool| {
+        let outcome = if used { "used" } else { "dropped" };
+        shared
+            .metrics
+            .early_shares
+            .with_label_values(&[outcome])
+            .inc();
+    };
+    if early.is_some() && (skip || k == 0) {
+        count_early(false);
+    }
     if skip && k > 0 {
         shared.metrics.steps.with_label_values(&["skipped"]).inc();
         record.flags.skipped_verification = true;
@@ -523,24 +570,15 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
 
     let t1 = Instant::now();
     if k > 0 {
-        let replicas = shared.replicas.snapshot();
         if replicas.is_empty() {
             record.note = Some("no live verifier replica".into());
         }
-        let transport = ZenohTransport {
-            queriers: shared.queriers.clone(),
-        };
         let live = {
             let set = shared.replicas.clone();
             move || set.snapshot()
         };
-        let policy = DispatchPolicy {
-            subset_size: config.subset_size as usize,
-            replica_share: config.replica_share,
-            min_attempt: Duration::from_millis(config.min_attempt_ms),
-        };
-        let rotation = obs.step as usize;
         tracing::debug!(k, replicas = replicas.len(), "candidates received");
+        let sent_early = early.is_some();
         let v = dispatch::verify(
             &transport,
             &replicas,
@@ -551,8 +589,12 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
             deadline,
             rotation,
             policy,
+            early,
         )
         .await;
+        if sent_early {
+            count_early(v.early_shares_used);
+        }
         for a in &v.attempts {
             let m = &shared.metrics;
             match &a.result {
@@ -632,11 +674,13 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
     (action, record)
 }
 
-/// Asks a live sampler (round-robin) for candidates.
+/// Asks a live sampler (round-robin) for candidates, to be published under `publish_tag` too
+/// when it is set.
 async fn sample(
     shared: &Shared,
     obs: &Observation,
     deadline: Instant,
+    publish_tag: Option<u64>,
 ) -> Result<SampleReply, String> {
     let config = &shared.config;
     let samplers = shared.samplers.snapshot();
@@ -651,6 +695,7 @@ async fn sample(
         step: obs.step,
         k: config.k,
         temperature: config.temperature,
+        publish_tag,
     };
     let reply: SampleReply = query(
         &shared.queriers,
@@ -784,4 +829,13 @@ impl ScoreTransport for ZenohTransport {
         async move { query::<ScoreReply>(&queriers, key, internal::encode(&request), timeout).await }
             .boxed()
     }
+}
+
+/// A random number from the standard library's per-process hash keys, enough to keep two
+/// coordinators' tags apart.
+fn random_u64() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u32(std::process::id());
+    h.finish()
 }

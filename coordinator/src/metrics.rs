@@ -18,6 +18,8 @@ pub struct Metrics {
     /// Round-trip scoring latency per replica, as the coordinator sees it.
     pub replica_latency: HistogramVec,
     pub redispatches: IntCounter,
+    /// Steps whose shares went out early, by whether they served as the first attempts.
+    pub early_shares: IntCounterVec,
     pub fallbacks: IntCounterVec,
     pub sampler_errors: IntCounter,
     pub superseded: IntCounter,
@@ -37,6 +39,9 @@ impl Metrics {
         }
         for outcome in ["verified", "degraded", "fallback", "skipped"] {
             m.steps.with_label_values(&[outcome]);
+        }
+        for outcome in ["used", "dropped"] {
+            m.early_shares.with_label_values(&[outcome]);
         }
         m.fallbacks.with_label_values(&[fallback_policy]);
         for reason in verispace_common::InputError::REASONS {
@@ -92,6 +97,13 @@ impl Metrics {
             ).expect("metric")),
             redispatches: reg(r, IntCounter::new(
                 "verispace_redispatches_total", "Candidate subsets sent to another replica after a failure or timeout.",
+            ).expect("metric")),
+            early_shares: reg(r, IntCounterVec::new(
+                Opts::new(
+                    "verispace_early_shares_total",
+                    "Steps whose replica shares were sent when the step started, by outcome: used (they were the first attempts) or dropped (the sampler returned fewer candidates than k, skipped verification or failed).",
+                ),
+                &["outcome"],
             ).expect("metric")),
             fallbacks: reg(r, IntCounterVec::new(
                 Opts::new("verispace_fallbacks_total", "Steps answered with the fallback action, by fallback policy."),

@@ -22,7 +22,7 @@ use prometheus::{HistogramOpts, HistogramVec, IntCounter, IntCounterVec, Opts, R
 use serde::{Deserialize, Serialize};
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
-use verispace_common::internal::{self, ErrorReply, SampleReply, SampleRequest};
+use verispace_common::internal::{self, CandidateSet, ErrorReply, SampleReply, SampleRequest};
 use verispace_common::net::ZenohSettings;
 use verispace_common::observation_cache::{ObservationCache, Patience};
 use verispace_common::{keys, telemetry, validate, Limits, Observation};
@@ -414,6 +414,26 @@ async fn answer(
         }
         metrics.requests.with_label_values(&["ok"]).inc();
         tracing::debug!(candidates = candidates.len(), "proposal ready");
+        if let Some(tag) = req.publish_tag {
+            // Published before the reply leaves: the replicas waiting on it are the critical
+            // path, the coordinator only needs the candidates for its record.
+            let set = CandidateSet {
+                robot: req.robot.clone(),
+                step: req.step,
+                tag,
+                candidates: candidates.clone(),
+                skip_verification: proposal.skip_verification,
+            };
+            if let Err(e) = session
+                .put(keys::candidates(&req.robot), internal::encode(&set))
+                .express(true)
+                .await
+            {
+                // The replicas' shares then time out and the coordinator sends the
+                // candidates itself.
+                tracing::warn!(error = %e, "could not publish the candidate set");
+            }
+        }
         Ok(SampleReply {
             candidates,
             skip_verification: proposal.skip_verification,

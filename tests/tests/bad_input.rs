@@ -4,7 +4,9 @@
 
 use std::time::Duration;
 
-use verispace_common::internal::{self, ErrorReply, IndexedAction, SampleRequest, ScoreRequest};
+use verispace_common::internal::{
+    self, ErrorReply, IndexedAction, PublishedShare, SampleRequest, ScoreRequest,
+};
 use verispace_common::{keys, Action, Depth, Observation};
 use verispace_tests::harness::{self, metric, scrape, test_observation, Fabric, TestRobot};
 
@@ -146,6 +148,7 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
             step,
             k,
             temperature: 1.0,
+            publish_tag: None,
         };
         let e = error_reply(session, keys::sampler("sampler-a"), internal::encode(&req)).await;
         assert_eq!(e.kind, "out_of_range", "{what}");
@@ -160,6 +163,7 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
         step,
         k: 4,
         temperature: f32::NAN,
+        publish_tag: None,
     };
     let e = error_reply(session, keys::sampler("sampler-a"), internal::encode(&req)).await;
     assert!(
@@ -174,6 +178,7 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
         robot: "arm-1".into(),
         step,
         candidates: vec![],
+        published: None,
     };
     let e = error_reply(session, keys::score("replica-0"), internal::encode(&none)).await;
     assert_eq!(e.kind, "out_of_range");
@@ -185,6 +190,7 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
             index: 0,
             action: Action([f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]),
         }],
+        published: None,
     };
     let e = error_reply(session, keys::score("replica-0"), internal::encode(&nan)).await;
     assert_eq!(e.kind, "non_finite");
@@ -195,6 +201,7 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
             index: 0,
             action: Action([0.0; 7]),
         }],
+        published: None,
     };
     let e = error_reply(
         session,
@@ -203,6 +210,51 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     )
     .await;
     assert_eq!(e.kind, "unavailable", "an observation nobody has: {e:?}");
+
+    // Shares of a published candidate set: an empty range, a request that also carries
+    // candidates, and a set nobody publishes (refused once its wait is over).
+    let share = |start, end| PublishedShare {
+        tag: 99,
+        start,
+        end,
+        wait_ms: 100,
+    };
+    let empty = ScoreRequest {
+        robot: "arm-1".into(),
+        step,
+        candidates: vec![],
+        published: Some(share(3, 3)),
+    };
+    let e = error_reply(session, keys::score("replica-0"), internal::encode(&empty)).await;
+    assert!(
+        e.kind == "out_of_range" && e.message.contains("published"),
+        "{e:?}"
+    );
+    let both = ScoreRequest {
+        published: Some(share(0, 1)),
+        ..nan.clone()
+    };
+    let e = error_reply(session, keys::score("replica-0"), internal::encode(&both)).await;
+    assert_eq!(e.kind, "malformed", "{e:?}");
+    let unpublished = ScoreRequest {
+        published: Some(share(0, 2)),
+        ..empty
+    };
+    let e = error_reply(
+        session,
+        keys::score("replica-0"),
+        internal::encode(&unpublished),
+    )
+    .await;
+    assert!(
+        e.kind == "unavailable" && e.message.contains("not published within 100 ms"),
+        "{e:?}"
+    );
+    // A candidate set that is not one is refused by the replica, which stays up.
+    session
+        .put(keys::candidates("arm-1"), b"junk".to_vec())
+        .await
+        .unwrap();
 
     // Everything is still up and the next good step is verified.
     assert!(fabric.coordinator.as_mut().unwrap().is_running());
@@ -231,6 +283,18 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     assert_eq!(count("too_large"), 1.0);
     assert_eq!(count("empty"), 1.0);
     assert_eq!(count("key_mismatch"), 1.0);
+    let replica_text = scrape(&fabric.replicas[0]).await;
+    let replica_count = |reason: &str| {
+        metric(
+            &replica_text,
+            "verispace_rejected_inputs_total",
+            &[("reason", reason)],
+        )
+        .unwrap()
+    };
+    // The junk observation (every subscriber refuses it), the junk score request, the one with
+    // candidates and a share, and the junk candidate set.
+    assert_eq!(replica_count("malformed"), 4.0);
     let sampler_text = scrape(&fabric.samplers[0]).await;
     assert!(
         metric(

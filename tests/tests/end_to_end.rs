@@ -1,8 +1,9 @@
 //! End to end over real processes: a test robot publishes observations and checks that each
 //! action is the argmax of the scores reported in its decision record, and that those scores
-//! are the scoring double's own. Covers k = 1, 8, 32 with 1 and 3 replicas, the
-//! gripper-majority selection, and the real sampler in front of an OpenVLA REST server. Costs
-//! about 25 s.
+//! are the scoring double's own. Covers k = 1, 8, 32 with 1 and 3 replicas (the replicas
+//! taking their shares from the sampler's publication, and once from the coordinator's
+//! requests), the gripper-majority selection, and the real sampler in front of an OpenVLA REST
+//! server. Costs about 25 s.
 
 use std::collections::HashSet;
 use std::time::Duration;
@@ -14,7 +15,7 @@ use verispace_tests::harness::{self, test_observation, Fabric, Spawned, TestRobo
 
 const STEPS: u64 = 6;
 
-async fn run_case(k: u32, replicas: usize) {
+async fn run_case(k: u32, replicas: usize, early_shares: bool) {
     let mut fabric = Fabric::new().await;
     fabric.start_test_sampler("sampler-a", 1.0).await;
     for r in 0..replicas {
@@ -22,7 +23,9 @@ async fn run_case(k: u32, replicas: usize) {
             .start_test_replica(&format!("replica-{r}"), 1.0, 0.2)
             .await;
     }
-    fabric.start_coordinator(&[&format!("k={k}")]).await;
+    fabric
+        .start_coordinator(&[&format!("k={k}"), &format!("early_shares={early_shares}")])
+        .await;
     fabric.wait_coordinator().await;
     fabric
         .wait_metric(
@@ -74,31 +77,50 @@ async fn run_case(k: u32, replicas: usize) {
         scored >= (k as u64 * STEPS) as f64,
         "candidates_scored_total = {scored}"
     );
+    // Every step's shares went out when it started and were its first attempts, unless the
+    // coordinator sends the candidates itself.
+    let early = |outcome| {
+        harness::metric(
+            &text,
+            "verispace_early_shares_total",
+            &[("outcome", outcome)],
+        )
+        .unwrap()
+    };
+    if early_shares {
+        assert!(early("used") >= STEPS as f64, "{text}");
+    } else {
+        assert_eq!(early("used") + early("dropped"), 0.0);
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k1_one_replica() {
-    run_case(1, 1).await;
+    run_case(1, 1, true).await;
 }
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k1_three_replicas() {
-    run_case(1, 3).await;
+    run_case(1, 3, true).await;
 }
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k8_one_replica() {
-    run_case(8, 1).await;
+    run_case(8, 1, true).await;
 }
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k8_three_replicas() {
-    run_case(8, 3).await;
+    run_case(8, 3, true).await;
+}
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn k8_three_replicas_without_early_shares() {
+    run_case(8, 3, false).await;
 }
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k32_one_replica() {
-    run_case(32, 1).await;
+    run_case(32, 1, true).await;
 }
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn k32_three_replicas() {
-    run_case(32, 3).await;
+    run_case(32, 3, true).await;
 }
 
 /// With `selection = "gripper-majority"` the coordinator executes the best-scored candidate

@@ -300,6 +300,7 @@ async fn late_replica_fetches_a_missed_observation() {
             index: 2,
             action: candidate,
         }],
+        published: None,
     };
     let reply = verispace_tests::harness::query_once(
         &fabric.router.session,

@@ -4,11 +4,15 @@
 //! declares the liveliness token `keys::replica_alive(id)` (how the coordinator discovers it)
 //! and the queryable `keys::score(id)`. It subscribes to every robot's observations and starts
 //! encoding the scene the moment one arrives, so a score request, which carries only the robot,
-//! the step and the candidates, leaves only candidate-dependent work on the critical path.
+//! the step and the candidates, leaves only candidate-dependent work on the critical path. A
+//! request sent when the step starts names its share of the candidates the sampler is about to
+//! publish instead of carrying them; the replica takes them from that publication
+//! ([`published`]), so they reach it in one hop.
 //!
 //! The serving code is generic over a [`Scorer`] and knows nothing of layers.
 
 pub mod model;
+mod published;
 pub mod scorer;
 
 use std::net::SocketAddr;
@@ -18,11 +22,12 @@ use std::time::{Duration, Instant};
 
 use futures::FutureExt;
 use prometheus::{Histogram, HistogramOpts, IntCounter, IntCounterVec, Opts, Registry};
+use published::PublishedSets;
 use serde::{Deserialize, Serialize};
 use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
-use verispace_common::internal::{self, ErrorReply, ScoreReply, ScoreRequest};
+use verispace_common::internal::{self, CandidateSet, ErrorReply, ScoreReply, ScoreRequest};
 use verispace_common::net::ZenohSettings;
 use verispace_common::observation_cache::{ObservationCache, Patience};
 use verispace_common::{keys, telemetry, validate, Action, InputError, Limits, Observation};
@@ -78,6 +83,9 @@ pub struct Config {
     pub arrival_grace_ms: u64,
     /// Time allowed to fetch an observation from the coordinator's store, in ms.
     pub fetch_timeout_ms: u64,
+    /// The longest a request for a share of candidates not yet published waits for the
+    /// sampler's publication, in ms, whatever the request asks.
+    pub max_share_wait_ms: u64,
     /// Model computations (scene encodings and scorings) run at once. One suits a GPU or a
     /// model that uses every core; raise it for light models on many cores.
     pub max_concurrent_compute: usize,
@@ -98,6 +106,7 @@ impl Default for Config {
             cache_steps: 4,
             arrival_grace_ms: 50,
             fetch_timeout_ms: 500,
+            max_share_wait_ms: 5000,
             max_concurrent_compute: 1,
             checkpoint: None,
             device: "cpu".into(),
@@ -125,6 +134,7 @@ struct Metrics {
     scene: Histogram,
     score: Histogram,
     scene_wait: Histogram,
+    share_wait: Histogram,
     candidates: IntCounter,
     fetched: IntCounter,
     rejected: IntCounterVec,
@@ -153,7 +163,7 @@ impl Metrics {
         let m = Metrics {
             requests: counter_vec(
                 "verispace_verifier_requests_total",
-                "Score requests by outcome (ok, rejected, unavailable, model_error).",
+                "Score requests by outcome (ok, rejected, unavailable, skipped, model_error).",
                 "outcome",
             ),
             scene: hist(
@@ -167,6 +177,10 @@ impl Metrics {
             scene_wait: hist(
                 "verispace_verifier_scene_wait_seconds",
                 "Time a score request waited for its scene (zero when the scene was ready).",
+            ),
+            share_wait: hist(
+                "verispace_verifier_share_wait_seconds",
+                "Time a request for a share of published candidates waited for the sampler's set.",
             ),
             candidates: counter(
                 "verispace_verifier_candidates_scored_total",
@@ -185,7 +199,7 @@ impl Metrics {
         for reason in InputError::REASONS {
             m.rejected.with_label_values(&[reason]);
         }
-        for outcome in ["ok", "rejected", "unavailable", "model_error"] {
+        for outcome in ["ok", "rejected", "unavailable", "skipped", "model_error"] {
             m.requests.with_label_values(&[outcome]);
         }
         m
@@ -259,6 +273,27 @@ where
             )
             .await?
     };
+    let published = PublishedSets::new();
+    let sets = {
+        let (sets, m, limits) = (published.clone(), metrics.clone(), config.limits.clone());
+        let subscriber = session.declare_subscriber(keys::ALL_CANDIDATES).await?;
+        let shutdown = shutdown.clone();
+        tokio::spawn(async move {
+            loop {
+                let sample = tokio::select! {
+                    _ = shutdown.cancelled() => return,
+                    s = subscriber.recv_async() => match s { Ok(s) => s, Err(_) => return },
+                };
+                match read_candidate_set(&sample.payload().to_bytes(), &limits) {
+                    Ok(set) => sets.insert(set),
+                    Err(e) => {
+                        m.rejected.with_label_values(&[e.reason()]).inc();
+                        tracing::warn!(key = %sample.key_expr(), error = %e, "candidate set refused");
+                    }
+                }
+            }
+        })
+    };
     let queryable = session
         .declare_queryable(keys::score(&config.id))
         .complete(true)
@@ -278,6 +313,7 @@ where
         config,
         scorer,
         cache,
+        published,
         compute,
         metrics,
         session: session.clone(),
@@ -293,6 +329,7 @@ where
     )
     .await;
     feed.abort();
+    sets.abort();
     let _ = session.close().await;
     let _ = http.await;
     Ok(())
@@ -303,6 +340,7 @@ struct Ctx<S: Scorer> {
     patience: Patience,
     scorer: Arc<S>,
     cache: Arc<ObservationCache<S::Scene>>,
+    published: Arc<PublishedSets>,
     compute: Arc<Semaphore>,
     metrics: Arc<Metrics>,
     session: zenoh::Session,
@@ -318,6 +356,56 @@ impl<S: Scorer> Ctx<S> {
         }
     }
 
+    /// The candidates `req` asks to score: its own, or its share of the set the sampler
+    /// publishes, once that has arrived.
+    async fn share_of(&self, req: &ScoreRequest) -> Result<Vec<Action>, ErrorReply> {
+        let Some(share) = req.published else {
+            return Ok(req.candidates.iter().map(|c| c.action).collect());
+        };
+        let t = Instant::now();
+        let wait = Duration::from_millis((share.wait_ms as u64).min(self.config.max_share_wait_ms));
+        let set = self
+            .published
+            .wait(&req.robot, req.step, share.tag, wait)
+            .await;
+        self.metrics.share_wait.observe(t.elapsed().as_secs_f64());
+        let outcome = |label: &str, message: String| {
+            self.metrics.requests.with_label_values(&[label]).inc();
+            ErrorReply {
+                kind: label.into(),
+                message,
+            }
+        };
+        let Some(set) = set else {
+            return Err(outcome(
+                "unavailable",
+                format!(
+                    "candidate set {} of step {} not published within {} ms",
+                    share.tag,
+                    req.step,
+                    wait.as_millis()
+                ),
+            ));
+        };
+        if set.skip_verification {
+            return Err(outcome(
+                "skipped",
+                "the sampler skipped verification for this step".into(),
+            ));
+        }
+        let (start, end) = (share.start as usize, share.end as usize);
+        match set.candidates.get(start..end) {
+            Some(actions) => Ok(actions.to_vec()),
+            None => Err(outcome(
+                "unavailable",
+                format!(
+                    "the published set has {} candidates, the share asks for {start}..{end}",
+                    set.candidates.len()
+                ),
+            )),
+        }
+    }
+
     async fn answer(&self, bytes: &[u8]) -> Result<ScoreReply, ErrorReply> {
         let limits = &self.config.limits;
         validate::check_message_size("score request", bytes.len(), limits)
@@ -328,14 +416,35 @@ impl<S: Scorer> Ctx<S> {
             })
         })?;
         validate::check_id("robot", &req.robot, limits).map_err(|e| self.reject(e))?;
-        let n = req.candidates.len();
-        if n == 0 || n > limits.max_k as usize {
-            return Err(self.reject(InputError::OutOfRange {
-                field: "candidates".into(),
-                value: n.to_string(),
-                allowed: format!("[1, {}]", limits.max_k),
-            }));
-        }
+        let n = match (&req.published, req.candidates.len()) {
+            (None, n) => {
+                if n == 0 || n > limits.max_k as usize {
+                    return Err(self.reject(InputError::OutOfRange {
+                        field: "candidates".into(),
+                        value: n.to_string(),
+                        allowed: format!("[1, {}]", limits.max_k),
+                    }));
+                }
+                n
+            }
+            (Some(share), 0) => {
+                if share.start >= share.end || share.end > limits.max_k {
+                    return Err(self.reject(InputError::OutOfRange {
+                        field: "published".into(),
+                        value: format!("{}..{}", share.start, share.end),
+                        allowed: format!("a non-empty range within 0..{}", limits.max_k),
+                    }));
+                }
+                (share.end - share.start) as usize
+            }
+            (Some(_), _) => {
+                return Err(self.reject(InputError::Malformed {
+                    message: "a score request carries candidates or names published ones, \
+                              not both"
+                        .into(),
+                }))
+            }
+        };
         if let Some(i) = req.candidates.iter().position(|c| !c.action.is_finite()) {
             return Err(self.reject(InputError::NonFinite {
                 field: format!("candidates[{i}].action"),
@@ -347,24 +456,29 @@ impl<S: Scorer> Ctx<S> {
         async move {
             tracing::debug!("request received");
             let t0 = Instant::now();
-            let (scene, fetched) = self
-                .cache
-                .obtain(&self.session, &req.robot, req.step, self.patience)
-                .await
-                .map_err(|e| {
-                    self.metrics
-                        .requests
-                        .with_label_values(&["unavailable"])
-                        .inc();
-                    ErrorReply {
-                        kind: "unavailable".into(),
-                        message: e.to_string(),
-                    }
-                })?;
+            // The scene and a published share are awaited together: both are usually under way.
+            let scene = async {
+                let r = self
+                    .cache
+                    .obtain(&self.session, &req.robot, req.step, self.patience)
+                    .await;
+                (r, t0.elapsed())
+            };
+            let ((scene, scene_wait), actions) = tokio::join!(scene, self.share_of(&req));
+            let actions = actions?;
+            let (scene, fetched) = scene.map_err(|e| {
+                self.metrics
+                    .requests
+                    .with_label_values(&["unavailable"])
+                    .inc();
+                ErrorReply {
+                    kind: "unavailable".into(),
+                    message: e.to_string(),
+                }
+            })?;
             if fetched {
                 self.metrics.fetched.inc();
             }
-            let scene_wait = t0.elapsed();
             self.metrics.scene_wait.observe(scene_wait.as_secs_f64());
 
             let model_error = |message: String| {
@@ -377,7 +491,6 @@ impl<S: Scorer> Ctx<S> {
                     message,
                 }
             };
-            let actions: Vec<Action> = req.candidates.iter().map(|c| c.action).collect();
             let permit = self
                 .compute
                 .clone()
@@ -421,4 +534,28 @@ impl<S: Scorer> Ctx<S> {
         .instrument(span)
         .await
     }
+}
+
+/// A published candidate set, checked as a score request's candidates are.
+fn read_candidate_set(bytes: &[u8], limits: &Limits) -> Result<CandidateSet, InputError> {
+    validate::check_message_size("candidate set", bytes.len(), limits)?;
+    let set: CandidateSet = internal::decode(bytes).map_err(|e| InputError::Malformed {
+        message: e.to_string(),
+    })?;
+    validate::check_id("robot", &set.robot, limits)?;
+    let n = set.candidates.len();
+    if n == 0 || n > limits.max_k as usize {
+        return Err(InputError::OutOfRange {
+            field: "candidates".into(),
+            value: n.to_string(),
+            allowed: format!("[1, {}]", limits.max_k),
+        });
+    }
+    if let Some(i) = set.candidates.iter().position(|a| !a.is_finite()) {
+        return Err(InputError::NonFinite {
+            field: format!("candidates[{i}]"),
+            index: i,
+        });
+    }
+    Ok(set)
 }

@@ -6,14 +6,16 @@
 //! the two things that decide a grasp: the gripper command (wrong, and of that, closed where
 //! the expert keeps it open) and the translation error. For the verifier's early closes with
 //! nothing held it also prints how far the end effector is from the source object.
-//! With `GATE` = `greedy` (or `majority`) the verifier ranks only the candidates whose gripper
-//! command agrees with the greedy action's (or with most candidates'), the rest when none does.
+//! With `GATE` = `greedy` the verifier ranks only the candidates whose gripper command agrees
+//! with the greedy action's (all of them when none does); with `majority` the choice is the
+//! fabric's `gripper-majority` selection.
 //! `cargo run --release -p verispace-cli --example selection_quality -- POLICY VERIFIER K TAU EPISODES [GATE]`.
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::train::normalised_rmse;
 use verispace_common::action::GRIPPER;
+use verispace_common::selection::{self, gripper_open, Selection};
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -105,21 +107,24 @@ fn main() -> anyhow::Result<()> {
                         .max_by(|&a, &b| (sign * v[a]).total_cmp(&(sign * v[b])))
                         .expect("k >= 1")
                 };
-                let open = |a: &Action| a.0[GRIPPER] > 0.5;
-                let gate_open = match gate {
-                    "greedy" => Some(open(&greedy)),
-                    "majority" => Some(2 * candidates.iter().filter(|c| open(c)).count() > k),
-                    _ => None,
+                let chosen = match gate {
+                    "greedy" => {
+                        let agrees = |c: &Action| gripper_open(c) == gripper_open(&greedy);
+                        let any = candidates.iter().any(agrees);
+                        let gated: Vec<f32> = candidates
+                            .iter()
+                            .zip(&scores)
+                            .map(|(c, &s)| if any && !agrees(c) { f32::MIN } else { s })
+                            .collect();
+                        argmax(&gated, 1.0)
+                    }
+                    "majority" => {
+                        let scores: Vec<Option<f32>> = scores.iter().copied().map(Some).collect();
+                        selection::select(Selection::GripperMajority, &candidates, &scores)
+                            .expect("every candidate is scored")
+                    }
+                    _ => argmax(&scores, 1.0),
                 };
-                let gated: Vec<f32> = candidates
-                    .iter()
-                    .zip(&scores)
-                    .map(|(c, &s)| match gate_open {
-                        Some(g) if open(c) != g => s - 1e6,
-                        _ => s,
-                    })
-                    .collect();
-                let chosen = argmax(&gated, 1.0);
                 let privileged = ep.privileged();
                 if candidates[chosen].0[GRIPPER] <= 0.5
                     && e.0[GRIPPER] > 0.5

@@ -15,7 +15,8 @@ pub struct Metrics {
     pub candidates_scored: IntCounter,
     pub replica_timeouts: IntCounterVec,
     pub replica_errors: IntCounterVec,
-    /// Round-trip scoring latency per replica, as the coordinator sees it.
+    /// Scoring latency per replica as the coordinator sees it: from the moment it has the
+    /// candidates (an early share was sent before) or sends a re-dispatch, to the reply.
     pub replica_latency: HistogramVec,
     pub redispatches: IntCounter,
     /// Steps whose shares went out early, by whether they served as the first attempts.
@@ -92,7 +93,7 @@ impl Metrics {
                 &["replica"],
             ).expect("metric")),
             replica_latency: reg(r, HistogramVec::new(
-                hist_opts("verispace_replica_score_duration_seconds", "Score request round trip per replica."),
+                hist_opts("verispace_replica_score_duration_seconds", "Time from the step's candidates (or a re-dispatch) to a replica's scores, per replica."),
                 &["replica"],
             ).expect("metric")),
             redispatches: reg(r, IntCounter::new(

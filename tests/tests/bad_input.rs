@@ -18,6 +18,16 @@ async fn error_reply(session: &zenoh::Session, key: String, payload: Vec<u8>) ->
     internal::decode(&err).expect("a typed error reply")
 }
 
+/// The inputs a process refused for `reason`, from its metrics text.
+fn rejected(text: &str, reason: &str) -> f64 {
+    metric(
+        text,
+        "verispace_rejected_inputs_total",
+        &[("reason", reason)],
+    )
+    .expect("every reason is exported")
+}
+
 fn with(step: u64, f: impl FnOnce(&mut Observation)) -> Observation {
     let mut obs = test_observation("arm-1", step, 64, 48);
     f(&mut obs);
@@ -269,40 +279,17 @@ async fn bad_input_is_refused_clearly_and_good_steps_continue() {
     assert!(action.verified);
 
     let text = scrape(fabric.coordinator()).await;
-    let count = |reason: &str| {
-        metric(
-            &text,
-            "verispace_rejected_inputs_total",
-            &[("reason", reason)],
-        )
-        .unwrap()
-    };
+    let count = |reason| rejected(&text, reason);
     assert_eq!(count("malformed"), 1.0);
     assert_eq!(count("size_mismatch"), 2.0);
     assert_eq!(count("non_finite"), 4.0);
     assert_eq!(count("too_large"), 1.0);
     assert_eq!(count("empty"), 1.0);
     assert_eq!(count("key_mismatch"), 1.0);
-    let replica_text = scrape(&fabric.replicas[0]).await;
-    let replica_count = |reason: &str| {
-        metric(
-            &replica_text,
-            "verispace_rejected_inputs_total",
-            &[("reason", reason)],
-        )
-        .unwrap()
-    };
     // The junk observation (every subscriber refuses it), the junk score request, the one with
     // candidates and a share, and the junk candidate set.
-    assert_eq!(replica_count("malformed"), 4.0);
+    let replica_text = scrape(&fabric.replicas[0]).await;
+    assert_eq!(rejected(&replica_text, "malformed"), 4.0);
     let sampler_text = scrape(&fabric.samplers[0]).await;
-    assert!(
-        metric(
-            &sampler_text,
-            "verispace_rejected_inputs_total",
-            &[("reason", "out_of_range")]
-        )
-        .unwrap()
-            >= 2.0
-    );
+    assert!(rejected(&sampler_text, "out_of_range") >= 2.0);
 }

@@ -72,7 +72,8 @@ pub struct Verified {
 /// [`split`], each naming its range of the set the sampler publishes, in flight.
 pub struct EarlyShares {
     k: usize,
-    shares: Vec<(String, InFlight)>,
+    /// Each share's replica, its range of the `k` and its request.
+    shares: Vec<(String, std::ops::Range<usize>, InFlight)>,
 }
 
 /// A spawned score request, cancelled when dropped unread.
@@ -122,7 +123,7 @@ pub fn send_shares(
                 }),
             };
             let reply = tokio::spawn(transport.score(&replica, request, wait));
-            (replica, InFlight(reply))
+            (replica, range, InFlight(reply))
         })
         .collect();
     EarlyShares { k, shares }
@@ -155,7 +156,7 @@ pub fn split(k: usize, replicas: usize, subset_size: usize) -> Vec<std::ops::Ran
 /// subsets to replicas from `live_now` until `deadline`. Subsets go to replicas round-robin
 /// starting at `rotation`, so consecutive steps spread the load. `early`, sent for this step
 /// with the same replicas and rotation, provides the first attempts when the sampler returned
-/// the `k` it was sent for; otherwise it is dropped and the subsets are sent here.
+/// at most the `k` it was sent for; otherwise it is dropped and the subsets are sent here.
 #[allow(clippy::too_many_arguments)]
 pub async fn verify(
     transport: &dyn ScoreTransport,
@@ -180,7 +181,30 @@ pub async fn verify(
     if replicas.is_empty() || k == 0 {
         return out;
     }
-    let subsets = split(k, replicas.len(), policy.subset_size);
+    // A sampler that returned fewer candidates than it was asked for (the augmentation's
+    // de-duplication) published that shorter set: each replica scores the part of its share
+    // the set has, and the shares past its end (the last ones, as the ranges ascend) are
+    // dropped. The subsets are then the shares' ranges, so a failed one is re-dispatched
+    // whole.
+    let (subsets, mut sent): (Vec<std::ops::Range<usize>>, Vec<Option<InFlight>>) = match early {
+        Some(e)
+            if e.k >= k
+                && e.shares.iter().enumerate().all(|(s, (replica, _, _))| {
+                    *replica == replicas[(s + rotation) % replicas.len()]
+                }) =>
+        {
+            out.early_shares_used = true;
+            e.shares
+                .into_iter()
+                .filter(|(_, range, _)| range.start < k)
+                .map(|(_, range, request)| (range.start..range.end.min(k), Some(request)))
+                .unzip()
+        }
+        _ => split(k, replicas.len(), policy.subset_size)
+            .into_iter()
+            .map(|range| (range, None))
+            .unzip(),
+    };
     let mut in_flight: HashMap<String, usize> = HashMap::new();
     let mut failed: HashSet<String> = HashSet::new();
     let mut pending = FuturesUnordered::new();
@@ -227,19 +251,6 @@ pub async fn verify(
         });
     };
 
-    let mut sent: Vec<Option<InFlight>> = match early {
-        Some(e)
-            if e.k == k
-                && e.shares.len() == subsets.len()
-                && e.shares.iter().enumerate().all(|(s, (replica, _))| {
-                    *replica == replicas[(s + rotation) % replicas.len()]
-                }) =>
-        {
-            out.early_shares_used = true;
-            e.shares.into_iter().map(|(_, f)| Some(f)).collect()
-        }
-        _ => subsets.iter().map(|_| None).collect(),
-    };
     for s in 0..subsets.len() {
         let replica = replicas[(s + rotation) % replicas.len()].clone();
         *in_flight.entry(replica.clone()).or_default() += 1;
@@ -336,10 +347,11 @@ mod tests {
     }
 
     /// Scores each candidate by its first component (a published share's candidate `i` by
-    /// `i`, as [`cands`] makes them); replica "bad" always fails, replica "slow" never
-    /// answers.
+    /// `i`, as [`cands`] makes them, of a set of `published` candidates); replica "bad" always
+    /// fails, replica "slow" never answers.
     struct Scripted {
         calls: Mutex<Vec<String>>,
+        published: u32,
     }
     impl ScoreTransport for Scripted {
         fn score(
@@ -350,6 +362,7 @@ mod tests {
         ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
             self.calls.lock().unwrap().push(replica.to_string());
             let replica = replica.to_string();
+            let published = self.published;
             async move {
                 match replica.as_str() {
                     "bad" => Err(AttemptError::Failed("boom".into())),
@@ -357,7 +370,9 @@ mod tests {
                     _ => Ok(ScoreReply {
                         replica,
                         scores: match req.published {
-                            Some(share) => (share.start..share.end).map(|i| i as f32).collect(),
+                            Some(share) => (share.start..share.end.min(published))
+                                .map(|i| i as f32)
+                                .collect(),
                             None => req.candidates.iter().map(|c| c.action.0[0]).collect(),
                         },
                         reasoning: None,
@@ -387,6 +402,7 @@ mod tests {
     async fn failed_and_hung_subsets_are_redispatched() {
         let t = Scripted {
             calls: Mutex::new(vec![]),
+            published: 0,
         };
         let replicas: Vec<String> = ["bad", "good", "slow"]
             .iter()
@@ -425,6 +441,7 @@ mod tests {
     async fn nothing_scored_when_every_replica_fails() {
         let t = Scripted {
             calls: Mutex::new(vec![]),
+            published: 0,
         };
         let replicas = vec!["bad".to_string()];
         let live = || vec!["bad".to_string()];
@@ -451,18 +468,31 @@ mod tests {
     }
 
     #[tokio::test]
-    async fn early_shares_are_the_first_attempts_when_k_matches() {
+    async fn early_shares_are_the_first_attempts_when_the_assignment_matches() {
         let replicas: Vec<String> = ["a", "bad", "c"].iter().map(|s| s.to_string()).collect();
         let live = {
             let r = replicas.clone();
             move || r.clone()
         };
-        for (sampled, used) in [(8, true), (6, false)] {
+        // Shares of 8 at rotation 0: a 0..3, bad 3..6, c 6..8.
+        for (sampled, rotation, used, calls, redispatched) in [
+            // All three shares, bad's re-dispatched.
+            (8, 0, true, 4, 1),
+            // The sampler gave five: c's share is past the end and dropped, bad's holds
+            // 3..5 and is re-dispatched as that.
+            (5, 0, true, 4, 1),
+            // Three: only a's share is used.
+            (3, 0, true, 3, 0),
+            // Another rotation: the three shares are dropped, three subsets sent anew, and
+            // bad's (0..3 at rotation 1) re-dispatched.
+            (8, 1, false, 7, 1),
+        ] {
             let t = Scripted {
                 calls: Mutex::new(vec![]),
+                published: sampled as u32,
             };
             let deadline = Instant::now() + Duration::from_millis(400);
-            let early = send_shares(&t, &replicas, "arm", 1, 8, 42, deadline, 1, POLICY);
+            let early = send_shares(&t, &replicas, "arm", 1, 8, 42, deadline, 0, POLICY);
             let v = verify(
                 &t,
                 &replicas,
@@ -471,20 +501,20 @@ mod tests {
                 1,
                 &cands(sampled),
                 deadline,
-                1,
+                rotation,
                 POLICY,
                 Some(early),
             )
             .await;
-            assert_eq!(v.early_shares_used, used);
-            assert_eq!(v.scored(), sampled, "{v:?}");
-            assert_eq!(v.scores[5], Some(5.0));
-            // Used: three shares, the failed one re-dispatched. Dropped (the sampler gave six
-            // candidates, not eight): three shares and three subsets sent anew, plus the
-            // re-dispatch.
-            let calls = t.calls.lock().unwrap().len();
-            assert_eq!(calls, if used { 4 } else { 7 }, "{:?}", t.calls);
-            assert_eq!(v.attempts.iter().filter(|a| a.redispatch).count(), 1);
+            let case = format!("{sampled} at rotation {rotation}: {v:?}");
+            assert_eq!(v.early_shares_used, used, "{case}");
+            assert_eq!(v.scored(), sampled, "{case}");
+            for i in 0..sampled {
+                assert_eq!(v.scores[i], Some(i as f32), "{case}");
+            }
+            assert_eq!(t.calls.lock().unwrap().len(), calls, "{case}");
+            let redispatches = v.attempts.iter().filter(|a| a.redispatch).count();
+            assert_eq!(redispatches, redispatched, "{case}");
         }
     }
 }

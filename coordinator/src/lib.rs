@@ -92,7 +92,8 @@ pub struct Config {
     /// Send each live replica its share of the step's candidates when the step starts, as an
     /// index range of the set the sampler publishes, so the candidates reach the replicas in
     /// one hop from the sampler instead of two through the coordinator. A share whose replica
-    /// fails is re-dispatched with the candidates themselves, as without it.
+    /// fails is re-dispatched with the candidates themselves, as without it. When the sampler
+    /// returns fewer than `k`, each share covers what of its range the set has.
     pub early_shares: bool,
     /// How the scores choose the action: `argmax` (the paper's rule) or `gripper-majority`
     /// (the highest score among the candidates that give the gripper command most candidates

@@ -102,7 +102,7 @@ impl Metrics {
             early_shares: reg(r, IntCounterVec::new(
                 Opts::new(
                     "verispace_early_shares_total",
-                    "Steps whose replica shares were sent when the step started, by outcome: used (they were the first attempts) or dropped (the sampler returned fewer candidates than k, skipped verification or failed).",
+                    "Steps whose replica shares were sent when the step started, by outcome: used (they were the first attempts) or dropped (the sampler skipped verification or failed).",
                 ),
                 &["outcome"],
             ).expect("metric")),

@@ -159,9 +159,10 @@ async fn gripper_majority_selection() {
     assert!(overruled > 0, "the argmax was open on every step");
 }
 
-/// The product sampler binary against a fake OpenVLA REST server, with Gaussian augmentation.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn openvla_backend_with_augmentation() {
+/// The product sampler binary against a fake OpenVLA REST server, with Gaussian augmentation
+/// (`augmentation`, the sampler's `--set` value), `replicas` test replicas and a coordinator
+/// asking for `k`.
+async fn openvla_fabric(augmentation: &str, replicas: usize, k: u32) -> (FakeOpenVla, Fabric) {
     let server = FakeOpenVla::start().await;
     let mut fabric = Fabric::new().await;
     let http = harness::free_http_addr();
@@ -173,7 +174,7 @@ async fn openvla_backend_with_augmentation() {
             r#"policy={{backend="openvla",openvla={{url="http://{}"}}}}"#,
             server.addr
         ),
-        "augmentation={initial_samples=5,seed=11}".to_string(),
+        format!("augmentation={augmentation}"),
     ] {
         args.push("--set".into());
         args.push(s);
@@ -186,10 +187,19 @@ async fn openvla_backend_with_augmentation() {
     );
     harness::wait_ready(&mut sampler, harness::START_TIMEOUT).await;
     fabric.samplers.push(sampler);
-    fabric.start_test_replica("replica-0", 1.0, 0.2).await;
-    fabric.start_coordinator(&["k=16"]).await;
+    for r in 0..replicas {
+        fabric
+            .start_test_replica(&format!("replica-{r}"), 1.0, 0.2)
+            .await;
+    }
+    fabric.start_coordinator(&[&format!("k={k}")]).await;
     fabric.wait_coordinator().await;
+    (server, fabric)
+}
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openvla_backend_with_augmentation() {
+    let (server, fabric) = openvla_fabric("{initial_samples=5,seed=11}", 1, 16).await;
     let robot = TestRobot::new(&fabric.router.session, "arm-2").await;
     let first = robot.first_step(0, Duration::from_secs(20)).await;
     let before = server.requests.load(std::sync::atomic::Ordering::SeqCst);
@@ -205,4 +215,50 @@ async fn openvla_backend_with_augmentation() {
     assert!(action.verified);
     let argmax = harness::argmax(&record.scores);
     assert_eq!(record.chosen, Some(argmax as u32));
+}
+
+/// Augmentation whose draws all clip to one point gives fewer candidates than `k` (the five
+/// initial samples and one draw): the replicas score them from the sampler's publication all
+/// the same, the share past the set's end is dropped and nothing is sent twice.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn augmentation_with_fewer_candidates_than_k_keeps_the_early_shares() {
+    const STEPS: u64 = 4;
+    let (_server, fabric) = openvla_fabric(
+        "{initial_samples=5,seed=11,lower=[0,0,0,0,0,0],upper=[0,0,0,0,0,0]}",
+        2,
+        16,
+    )
+    .await;
+    let robot = TestRobot::new(&fabric.router.session, "arm-3").await;
+    let first = robot.first_step(0, Duration::from_secs(20)).await;
+    for step in first..first + STEPS {
+        let obs = test_observation("arm-3", step, 64, 48);
+        let (action, record) = robot.step(&obs, Duration::from_secs(5)).await.unwrap();
+        assert_eq!(
+            record.candidates.len(),
+            6,
+            "five initial samples and one draw"
+        );
+        assert!(action.verified && record.scores.iter().all(|s| s.is_some()));
+        // Candidates 0..8 of 16 were replica-0's or replica-1's share (by the rotation);
+        // all six of them lie in it.
+        let first_scorer = &record.scored_by[0];
+        assert!(
+            record.scored_by.iter().all(|r| r == first_scorer),
+            "{record:?}"
+        );
+    }
+    let text = harness::scrape(fabric.coordinator()).await;
+    let early = |outcome| {
+        harness::metric(
+            &text,
+            "verispace_early_shares_total",
+            &[("outcome", outcome)],
+        )
+        .unwrap()
+    };
+    assert!(early("used") >= STEPS as f64, "{text}");
+    assert_eq!(early("dropped"), 0.0, "{text}");
+    let redispatched = harness::metric(&text, "verispace_redispatches_total", &[]);
+    assert_eq!(redispatched, Some(0.0), "{text}");
 }

@@ -393,13 +393,18 @@ impl<S: Scorer> Ctx<S> {
                 "the sampler skipped verification for this step".into(),
             ));
         }
-        let (start, end) = (share.start as usize, share.end as usize);
-        match set.candidates.get(start..end) {
+        // A sampler that de-duplicated its candidates published fewer than the `k` the
+        // shares split: the coordinator then expects the part of this share that the set has.
+        let (start, end) = (
+            share.start as usize,
+            (share.end as usize).min(set.candidates.len()),
+        );
+        match set.candidates.get(start..end).filter(|a| !a.is_empty()) {
             Some(actions) => Ok(actions.to_vec()),
             None => Err(outcome(
                 "unavailable",
                 format!(
-                    "the published set has {} candidates, the share asks for {start}..{end}",
+                    "the published set has {} candidates, the share starts at {start}",
                     set.candidates.len()
                 ),
             )),
@@ -466,6 +471,8 @@ impl<S: Scorer> Ctx<S> {
             };
             let ((scene, scene_wait), actions) = tokio::join!(scene, self.share_of(&req));
             let actions = actions?;
+            // A share of a set shorter than the `k` it was split from holds fewer.
+            let n = actions.len();
             let (scene, fetched) = scene.map_err(|e| {
                 self.metrics
                     .requests

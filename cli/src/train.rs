@@ -19,7 +19,9 @@
 //! policy's shape. Trained ([`TRAINED`]): LoRA on the decoder, the 3D modules (`scene.*`), the
 //! projector, the reward head and the embedding of the candidates' action values
 //! (`verispace_verifier::model::action`, without which the frozen action-token embeddings
-//! leave the bins unordered); the vision tower and the decoder's own weights stay frozen.
+//! leave the bins unordered), and with `--keypoint-tokens` the 3D keypoint embedding; the
+//! vision tower (unless `--train-vision`), the policy's keypoint layer and the decoder's own
+//! weights stay frozen.
 //!
 //! **Loss.** Bradley-Terry over all the step's pairs plus `lambda` times the reasoning
 //! cross-entropy (see `verispace_verifier::model::prompt::ReasoningTargets`), and, with
@@ -247,6 +249,16 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default)]
     pub gripper_state: bool,
+    /// Take the base policy's keypoint layer (frozen) and add its token and, with depth, the
+    /// 3D keypoint token after the scene tokens (see `ModelConfig::keypoints`).
+    #[arg(long)]
+    #[serde(default)]
+    pub keypoint_tokens: bool,
+    /// Train the vision tower too (otherwise frozen at the policy's), so that the patch
+    /// features can learn what tells candidates apart rather than what the policy needed.
+    #[arg(long)]
+    #[serde(default)]
+    pub train_vision: bool,
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -494,14 +506,27 @@ pub fn model_config(policy: &BasePolicy, options: &TrainOptions) -> ModelConfig 
     cfg.action_point = options.action_point;
     cfg.scene.sub_points = options.sub_points;
     cfg.gripper_state = options.gripper_state;
+    cfg.keypoints = if options.keypoint_tokens {
+        p.keypoints
+    } else {
+        0
+    };
     options.variant.apply(&mut cfg);
     cfg
 }
 
+/// Prefix of the vision tower's weights, trained with `--train-vision`.
+const VISION_TOWER: &str = "vision_tower.";
+
 /// Prefixes of the weights the verifier takes from the base policy.
-const FROM_POLICY: [&str; 3] = ["vision_tower.", "multi_modal_projector.", "language_model."];
-/// Copies the policy checkpoint's vision tower, projector and decoder into `weights`; every
-/// one must be there with the same shape.
+const FROM_POLICY: [&str; 4] = [
+    VISION_TOWER,
+    "multi_modal_projector.",
+    "language_model.",
+    "keypoints.",
+];
+/// Copies the policy checkpoint's vision tower, projector, decoder and keypoint layer (those
+/// of them the verifier has) into `weights`; every one must be there with the same shape.
 fn init_from_policy(weights: &VarMap, policy_dir: &Path, device: &Device) -> anyhow::Result<()> {
     let path = policy_dir.join("model.safetensors");
     let policy = candle_core::safetensors::load(&path, device)
@@ -722,7 +747,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         let data = weights.data().lock().expect("not poisoned");
         let mut names: Vec<&String> = data
             .keys()
-            .filter(|n| TRAINED.iter().any(|p| n.starts_with(p)) || n.starts_with(TRAIN_ONLY))
+            .filter(|n| {
+                TRAINED.iter().any(|p| n.starts_with(p))
+                    || n.starts_with(TRAIN_ONLY)
+                    || (options.train_vision && n.starts_with(VISION_TOWER))
+            })
             .collect();
         names.sort();
         names.iter().map(|n| data[*n].clone()).collect()

@@ -79,14 +79,7 @@ async fn run_case(k: u32, replicas: usize, early_shares: bool) {
     );
     // Every step's shares went out when it started and were its first attempts, unless the
     // coordinator sends the candidates itself.
-    let early = |outcome| {
-        harness::metric(
-            &text,
-            "verispace_early_shares_total",
-            &[("outcome", outcome)],
-        )
-        .unwrap()
-    };
+    let early = |outcome| early_shares_total(&text, outcome);
     if early_shares {
         assert!(early("used") >= STEPS as f64, "{text}");
     } else {
@@ -249,16 +242,19 @@ async fn augmentation_with_fewer_candidates_than_k_keeps_the_early_shares() {
         );
     }
     let text = harness::scrape(fabric.coordinator()).await;
-    let early = |outcome| {
-        harness::metric(
-            &text,
-            "verispace_early_shares_total",
-            &[("outcome", outcome)],
-        )
-        .unwrap()
-    };
+    let early = |outcome| early_shares_total(&text, outcome);
     assert!(early("used") >= STEPS as f64, "{text}");
     assert_eq!(early("dropped"), 0.0, "{text}");
     let redispatched = harness::metric(&text, "verispace_redispatches_total", &[]);
     assert_eq!(redispatched, Some(0.0), "{text}");
+}
+
+/// The coordinator's `verispace_early_shares_total` of `outcome`, from its metrics text.
+fn early_shares_total(text: &str, outcome: &str) -> f64 {
+    harness::metric(
+        text,
+        "verispace_early_shares_total",
+        &[("outcome", outcome)],
+    )
+    .expect("both outcomes are exported")
 }

@@ -53,6 +53,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         action_point: true,
         sub_points: 2,
         gripper_state: true,
+        keypoint_tokens: true,
+        train_vision: false,
         resume: false,
         progress: false,
     };
@@ -78,16 +80,15 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     let verifier_weights =
         candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu)
             .unwrap();
-    let name = "vision_tower.vision_model.embeddings.patch_embedding.weight";
-    let diff: f32 = (&policy_weights[name] - &verifier_weights[name])
-        .unwrap()
-        .abs()
-        .unwrap()
-        .sum_all()
-        .unwrap()
-        .to_scalar()
-        .unwrap();
-    assert_eq!(diff, 0.0);
+    let difference = |name: &str| weight_difference(&policy_weights, &verifier_weights, name);
+    assert_eq!(
+        difference("vision_tower.vision_model.embeddings.patch_embedding.weight"),
+        0.0
+    );
+    // So is its keypoint layer, and the 3D keypoint embedding beside it is trained.
+    assert_eq!(difference("keypoints.scores.weight"), 0.0);
+    assert_eq!(difference("keypoints.mlp_2.weight"), 0.0);
+    assert!(verifier_weights.contains_key("keypoints_3d.mlp_1.weight"));
     assert!(verifier_weights.keys().any(|k| k.starts_with("scene.")));
     // The training-only head is saved for `--resume`, so the resume below also checks that
     // it loads.
@@ -100,6 +101,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert!(model.config().reward_reads_action && model.config().action_point);
     assert_eq!(model.config().scene.sub_points, 2);
     assert!(model.config().gripper_state);
+    assert!(model.config().keypoints > 0);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
     options.steps = 5;
     options.checkpoint_every = 5;
@@ -122,8 +124,21 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.action_point = false;
     options.sub_points = 1;
     options.gripper_state = false;
+    options.keypoint_tokens = false;
     options.error_aux = 0.0;
+    // And with the vision tower trained.
+    options.train_vision = true;
     let report = train(&options).unwrap();
+    let trained =
+        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu)
+            .unwrap();
+    let moved = weight_difference(
+        &policy_weights,
+        &trained,
+        "vision_tower.vision_model.embeddings.patch_embedding.weight",
+    );
+    assert!(moved > 0.0, "--train-vision trains the vision tower");
+    options.train_vision = false;
     assert_eq!(report.train_reasoning_loss, 0.0);
     assert_eq!(report.train_error_aux_loss, 0.0);
     let model = checkpoint::load(&options.out, &Device::Cpu).unwrap();
@@ -131,6 +146,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert!(!model.config().reward_reads_action && !model.config().action_point);
     assert_eq!(model.config().scene.sub_points, 1);
     assert!(!model.config().gripper_state);
+    assert_eq!(model.config().keypoints, 0);
 
     // With the policy driving every step, the random policy spoils the rollout, yet every
     // step still gives an example labelled by the expert.
@@ -204,4 +220,20 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     let refused = train(&options).unwrap_err().to_string();
     assert!(refused.contains("--dagger-share"), "{refused}");
     std::fs::remove_dir_all(&root).ok();
+}
+
+/// The summed absolute difference of the weight `name` in two checkpoints.
+fn weight_difference(
+    a: &std::collections::HashMap<String, candle_core::Tensor>,
+    b: &std::collections::HashMap<String, candle_core::Tensor>,
+    name: &str,
+) -> f32 {
+    (&a[name] - &b[name])
+        .unwrap()
+        .abs()
+        .unwrap()
+        .sum_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
 }

@@ -14,8 +14,10 @@
 //! Weight names follow llava-hf: `vision_tower.vision_model.*`, `multi_modal_projector.*`,
 //! `language_model.*`; VeriSpace's own modules live under `scene.*` and `reward_head.*`, and
 //! LoRA adapters under `adapters.language_model.*`; the learned embedding of the candidates'
-//! action values ([`super::action`]) under `action_values.*`, and that of the gripper
-//! opening under `robot_state.*`.
+//! action values ([`super::action`]) under `action_values.*`, that of the gripper
+//! opening under `robot_state.*`, the base policy's keypoint layer under `keypoints.*` and
+//! the embedding of its keypoints in 3D under `keypoints_3d.*`
+//! ([`ModelConfig::keypoints`]).
 
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -25,10 +27,10 @@ use verispace_common::{Action, Observation, RobotState};
 use verispace_nn::action_tokenizer::{ActionStats, ActionTokenizer};
 use verispace_nn::decoder::{Decoder, DecoderConfig, KvCache, Mode};
 use verispace_nn::lora::LoraConfig;
-use verispace_nn::vision::{Projector, VisionConfig, VisionEncoder};
+use verispace_nn::vision::{Keypoints, Projector, VisionConfig, VisionEncoder};
 
 use super::action::ActionValueEncoder;
-use super::geometry::{back_project, patch_points, DepthRange};
+use super::geometry::{back_project, patch_points, DepthRange, PatchPoints};
 use super::objective::reasoning_cross_entropy;
 use super::objective::RewardHead;
 use super::prompt::{self, Layout, Reasoning, ReasoningTargets, Segment};
@@ -36,16 +38,22 @@ use super::scene::{Aggregation, SceneConfig, SceneEncoder};
 use super::text::TextTokenizer;
 
 /// Prefixes of the weights that fine-tuning updates: the 3D modules, the projector, the LoRA
-/// adapters, the reward head, the action-value embedding and the gripper-state embedding.
-/// The vision tower and the decoder's own weights stay frozen.
-pub const TRAINED: [&str; 6] = [
+/// adapters, the reward head, the action-value embedding, the gripper-state embedding and
+/// the 3D keypoint embedding. The vision tower, the keypoint layer and the decoder's own
+/// weights stay frozen.
+pub const TRAINED: [&str; 7] = [
     "scene.",
     "multi_modal_projector.",
     "adapters.",
     "reward_head.",
     "action_values.",
     "robot_state.",
+    "keypoints_3d.",
 ];
+
+/// Metres per unit of the 3D keypoint embedding's inputs: the tabletop's offsets are tenths
+/// of a metre.
+const KEYPOINT_SCALE_M: f32 = 0.1;
 
 /// Everything that fixes the model's shape and behaviour; stored with every checkpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -94,6 +102,16 @@ pub struct ModelConfig {
     /// so without the state "closed is good" is what most training steps teach.
     #[serde(default)]
     pub gripper_state: bool,
+    /// Channels of the base policy's spatial-softmax keypoint layer (`nn::vision::Keypoints`,
+    /// taken from the policy with its weights and kept frozen) whose token follows the scene
+    /// tokens, as it follows the image in the policy: the decoder the verifier starts from was
+    /// trained to read each object's image position from it. With depth, a second token
+    /// embeds each channel's heat map applied to the patches' back-projected points (where in
+    /// the robot base frame each thing the policy points at is), relative to the observed end
+    /// effector, with the end effector's position and the gripper opening: the 3D version of
+    /// what the policy acts on. 0 (the default, and every checkpoint before it) has neither.
+    #[serde(default)]
+    pub keypoints: usize,
 }
 
 impl ModelConfig {
@@ -148,6 +166,7 @@ impl ModelConfig {
             reward_reads_action: false,
             action_point: false,
             gripper_state: false,
+            keypoints: 0,
         }
     }
 
@@ -202,6 +221,7 @@ impl ModelConfig {
             reward_reads_action: false,
             action_point: false,
             gripper_state: false,
+            keypoints: 0,
         }
     }
 
@@ -280,6 +300,9 @@ pub struct VeriSpace {
     head: RewardHead,
     action_values: Option<ActionValueEncoder>,
     gripper_state: Option<candle_nn::Linear>,
+    keypoints: Option<Keypoints>,
+    /// The 3D keypoint token's two layers.
+    keypoints_3d: Option<(candle_nn::Linear, candle_nn::Linear)>,
     text: TextTokenizer,
     actions: ActionTokenizer,
     device: Device,
@@ -338,6 +361,26 @@ impl VeriSpace {
                 .gripper_state
                 .then(|| {
                     candle_nn::linear(1, cfg.decoder.hidden_size, vb.pp("robot_state.gripper"))
+                })
+                .transpose()?,
+            keypoints: (cfg.keypoints > 0)
+                .then(|| {
+                    Keypoints::new(
+                        &cfg.vision,
+                        cfg.keypoints,
+                        cfg.decoder.hidden_size,
+                        vb.pp("keypoints"),
+                    )
+                })
+                .transpose()?,
+            keypoints_3d: (cfg.keypoints > 0 && cfg.use_depth)
+                .then(|| -> Result<_> {
+                    let vb = vb.pp("keypoints_3d");
+                    let h = cfg.decoder.hidden_size;
+                    Ok((
+                        candle_nn::linear(3 * cfg.keypoints + 4, h, vb.pp("mlp_1"))?,
+                        candle_nn::linear(h, h, vb.pp("mlp_2"))?,
+                    ))
                 })
                 .transpose()?,
             text,
@@ -401,12 +444,16 @@ impl VeriSpace {
         Ok(embeds)
     }
 
-    /// Geometry tokens then projected aggregated visual tokens, `[1, n, hidden]`.
-    fn scene_embeds(&self, obs: &Observation) -> Result<Tensor> {
+    /// Geometry tokens, projected aggregated visual tokens, then, where the configuration has
+    /// them, the keypoint token and the 3D keypoint token, `[1, n, hidden]`.
+    ///
+    /// `mode` is the vision tower's: training needs its composite kernels only when the
+    /// tower itself is trained, but they give the same values either way.
+    fn scene_embeds(&self, obs: &Observation, mode: Mode) -> Result<Tensor> {
         let cam = &obs.camera;
         let (w, h) = (cam.width as usize, cam.height as usize);
         let pixels = self.vision.preprocess(&cam.rgb, w, h, &self.device)?;
-        let tokens = self.vision.forward(&pixels)?.squeeze(0)?;
+        let tokens = self.vision.forward_mode(&pixels, mode)?.squeeze(0)?;
         let patches = if self.cfg.use_depth {
             let grid = self.cfg.vision.grid();
             // The finest point grid the scene encoding reads: the patches', or their
@@ -439,12 +486,63 @@ impl VeriSpace {
             Some((patches, sub)) => self.scene.forward(&tokens, Some(patches), sub.as_ref())?,
             None => self.scene.forward(&tokens, None, None)?,
         };
-        let visual = self.projector.forward(&scene.visual)?;
-        let all = match scene.geometry {
-            Some(g) => Tensor::cat(&[g, visual], 0)?,
-            None => visual,
+        let mut all = vec![self.projector.forward(&scene.visual)?];
+        if let Some(g) = scene.geometry {
+            all.insert(0, g);
+        }
+        if let Some(keypoints) = &self.keypoints {
+            let out = keypoints.forward(&tokens.unsqueeze(0)?)?;
+            all.push(out.token.squeeze(0)?);
+            if let (Some(layers), Some((points, _))) = (&self.keypoints_3d, &patches) {
+                all.push(self.keypoints_3d_token(layers, &out.logits, points, &obs.state)?);
+            }
+        }
+        Tensor::cat(&all, 0)?.unsqueeze(0)
+    }
+
+    /// The 3D keypoint token, `[1, hidden]`: each channel's heat map, renormalised over the
+    /// patches with valid depth, weights the patches' points into one point per channel,
+    /// which enters relative to the end effector, beside the end effector's position and the
+    /// gripper opening. A channel whose map has no valid patch gives the end effector itself.
+    fn keypoints_3d_token(
+        &self,
+        (mlp_1, mlp_2): &(candle_nn::Linear, candle_nn::Linear),
+        logits: &Tensor,
+        points: &PatchPoints,
+        state: &RobotState,
+    ) -> Result<Tensor> {
+        let n = points.points.len();
+        let ee = state.ee_position;
+        let mut flat = Vec::with_capacity(3 * n);
+        let mut mask = Vec::with_capacity(n);
+        for (p, &valid) in points.points.iter().zip(&points.valid) {
+            flat.extend(if valid { *p } else { ee });
+            mask.push(if valid { 0.0 } else { f32::NEG_INFINITY });
+        }
+        let mask = Tensor::from_vec(mask, (1, 1, n), &self.device)?;
+        let any_valid = points.valid.iter().any(|&v| v);
+        let probs = if any_valid {
+            candle_nn::ops::softmax(&logits.broadcast_add(&mask)?, D::Minus1)?
+        } else {
+            candle_nn::ops::softmax(logits, D::Minus1)?
         };
-        all.unsqueeze(0)
+        let located = probs
+            .squeeze(0)?
+            .matmul(&Tensor::from_vec(flat, (n, 3), &self.device)?)?;
+        let ee_t = Tensor::from_vec(ee.to_vec(), (1, 3), &self.device)?;
+        let relative = (located.broadcast_sub(&ee_t)? / KEYPOINT_SCALE_M as f64)?.flatten_all()?;
+        let robot = Tensor::from_vec(
+            vec![
+                ee[0] / KEYPOINT_SCALE_M,
+                ee[1] / KEYPOINT_SCALE_M,
+                ee[2] / KEYPOINT_SCALE_M,
+                state.gripper,
+            ],
+            4,
+            &self.device,
+        )?;
+        let features = Tensor::cat(&[relative, robot], 0)?.unsqueeze(0)?;
+        mlp_2.forward(&mlp_1.forward(&features)?.gelu()?)
     }
 
     /// Greedy generation of up to `budget` tokens for every sequence in the batch, continuing
@@ -516,9 +614,9 @@ impl VeriSpace {
         for s in segments {
             match s {
                 Segment::Text(t) => pending.push(self.embed_text(t, batch)?),
-                Segment::Scene => {
-                    pending.push(self.scene_embeds(obs.expect("the scene is in the prefix"))?)
-                }
+                Segment::Scene => pending.push(
+                    self.scene_embeds(obs.expect("the scene is in the prefix"), Mode::Inference)?,
+                ),
                 Segment::Action => {
                     pending.push(actions.expect("candidate segments carry actions").clone())
                 }
@@ -601,7 +699,7 @@ impl VeriSpace {
         for s in segments {
             parts.push(match s {
                 Segment::Text(t) => self.embed_text(t, batch)?,
-                Segment::Scene => self.scene_embeds(obs)?,
+                Segment::Scene => self.scene_embeds(obs, Mode::Training)?,
                 Segment::Action => actions.expect("candidate segments carry actions").clone(),
                 Segment::Reasoning => candle_core::bail!(
                     "training reads reasoning annotations, it does not generate: use reasoning = prompted or off"
@@ -804,13 +902,23 @@ pub(crate) mod tests {
     }
 
     pub(crate) fn small(reasoning: Reasoning, layout: Layout) -> (VeriSpace, VarMap) {
+        small_with(|cfg| {
+            cfg.reasoning = reasoning;
+            cfg.layout = layout;
+        })
+    }
+
+    /// The small test model (prompted reasoning, shared-reasoning layout) with `change` made
+    /// to its configuration.
+    fn small_with(change: impl FnOnce(&mut ModelConfig)) -> (VeriSpace, VarMap) {
         let text = super::super::text::build_tiny_tokenizer(300).unwrap();
         let mut cfg = ModelConfig::tiny(text.vocab_size());
         cfg.vision.image_size = 64;
         cfg.scene.seeds = 8;
-        cfg.reasoning = reasoning;
-        cfg.layout = layout;
+        cfg.reasoning = Reasoning::Prompted;
+        cfg.layout = Layout::SharedReasoning;
         cfg.reasoning_budget = 4;
+        change(&mut cfg);
         let vm = VarMap::new();
         let model = VeriSpace::new(
             cfg,
@@ -1026,6 +1134,14 @@ pub(crate) mod tests {
             ("action-point", Box::new(|c| c.action_point = true)),
             ("sub-points", Box::new(|c| c.scene.sub_points = 4)),
             ("gripper-state", Box::new(|c| c.gripper_state = true)),
+            ("keypoints", Box::new(|c| c.keypoints = 4)),
+            (
+                "keypoints-no-depth",
+                Box::new(|c| {
+                    c.keypoints = 4;
+                    c.use_depth = false;
+                }),
+            ),
             ("fps", Box::new(|c| c.scene.aggregation = Aggregation::Fps)),
             (
                 "voxel",
@@ -1087,20 +1203,10 @@ pub(crate) mod tests {
         // Without the action point nothing reads the robot state.
         assert!(!plain.config().action_point);
         assert_eq!(moved(&plain), 0.0);
-        let text = super::super::text::build_tiny_tokenizer(300).unwrap();
-        let mut cfg = plain.config().clone();
-        cfg.action_point = true;
-        let vm = VarMap::new();
-        let model = VeriSpace::new(
-            cfg.clone(),
-            text,
-            stats(),
-            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        )
-        .unwrap();
+        let (model, _vm) = small_with(|c| c.action_point = true);
         assert!(moved(&model) > 1e-6, "the scores read where the gripper is");
         // It is embedded by D3SE's position encoding, so it needs depth and D3SE.
-        cfg.action_point = true;
+        let mut cfg = model.config().clone();
         cfg.scene.d3se = false;
         assert!(cfg.check().unwrap_err().contains("action_point"));
     }
@@ -1112,21 +1218,57 @@ pub(crate) mod tests {
         let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
         assert!(!plain.config().gripper_state);
         assert_eq!(change(&plain), 0.0);
-        let mut cfg = plain.config().clone();
-        cfg.gripper_state = true;
-        let vm = VarMap::new();
-        let model = VeriSpace::new(
-            cfg,
-            super::super::text::build_tiny_tokenizer(300).unwrap(),
-            stats(),
-            VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu),
-        )
-        .unwrap();
+        let (model, vm) = small_with(|c| c.gripper_state = true);
         assert!(change(&model) > 1e-6, "the scores read the gripper opening");
         let names: Vec<String> = vm.data().lock().unwrap().keys().cloned().collect();
         assert!(names
             .iter()
             .any(|n| n.starts_with("robot_state.") && TRAINED.iter().any(|p| n.starts_with(p))));
+    }
+
+    #[test]
+    fn the_keypoint_tokens_locate_in_3d_only_with_depth_and_train_only_that_embedding() {
+        let moved = |model: &VeriSpace| score_shift(model, |s| s.ee_position[1] -= 0.04);
+        // RGB only: the image token alone, which knows nothing of the robot state.
+        let (flat, vm) = small_with(|c| {
+            c.keypoints = 4;
+            c.use_depth = false;
+        });
+        assert_eq!(moved(&flat), 0.0);
+        assert!(!vm
+            .data()
+            .lock()
+            .unwrap()
+            .keys()
+            .any(|n| n.starts_with("keypoints_3d.")));
+        // With depth the 3D token places the keypoints relative to the end effector.
+        let (model, vm) = small_with(|c| c.keypoints = 4);
+        assert!(
+            moved(&model) > 1e-6,
+            "the 3D keypoints read where the gripper is"
+        );
+        let obs = observation(64, 64);
+        let c = candidates(3);
+        let loss = model
+            .forward_train(&obs, &c, None)
+            .unwrap()
+            .scores
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        let reached = |prefix: &str| {
+            data.iter()
+                .filter(|(n, _)| n.starts_with(prefix))
+                .any(|(_, v)| grads.get(v.as_tensor()).is_some())
+        };
+        assert!(reached("keypoints_3d.mlp_1") && reached("keypoints_3d.mlp_2"));
+        // The keypoint layer is the policy's and stays frozen: no trained prefix names it.
+        for name in data.keys().filter(|n| n.starts_with("keypoints.")) {
+            assert!(!TRAINED.iter().any(|p| name.starts_with(p)), "{name}");
+        }
     }
 
     #[test]

@@ -247,6 +247,24 @@ async fn augmentation_with_fewer_candidates_than_k_keeps_the_early_shares() {
     assert_eq!(early("dropped"), 0.0, "{text}");
     let redispatched = harness::metric(&text, "verispace_redispatches_total", &[]);
     assert_eq!(redispatched, Some(0.0), "{text}");
+    // The replica given the share past the set's end (8..16) found nothing to score: counted
+    // as skipped, not as a failure. The last step's may still be on its way.
+    let (mut skipped, mut unavailable) = (0.0, 0.0);
+    for replica in &fabric.replicas {
+        let text = harness::scrape(replica).await;
+        let requests = |outcome| {
+            harness::metric(
+                &text,
+                "verispace_verifier_requests_total",
+                &[("outcome", outcome)],
+            )
+            .expect("every outcome is exported")
+        };
+        skipped += requests("skipped");
+        unavailable += requests("unavailable");
+    }
+    assert!(skipped >= (STEPS - 1) as f64, "{skipped} skipped");
+    assert_eq!(unavailable, 0.0);
 }
 
 /// The coordinator's `verispace_early_shares_total` of `outcome`, from its metrics text.

@@ -163,7 +163,7 @@ impl Metrics {
         let m = Metrics {
             requests: counter_vec(
                 "verispace_verifier_requests_total",
-                "Score requests by outcome (ok, rejected, unavailable, skipped, model_error).",
+                "Score requests by outcome (ok, rejected, unavailable, skipped: nothing to score, as the sampler skipped verification or published fewer candidates than the share starts at, model_error).",
                 "outcome",
             ),
             scene: hist(
@@ -394,7 +394,8 @@ impl<S: Scorer> Ctx<S> {
             ));
         }
         // A sampler that de-duplicated its candidates published fewer than the `k` the
-        // shares split: the coordinator then expects the part of this share that the set has.
+        // shares split: the coordinator then expects the part of this share that the set has,
+        // and has dropped a share that starts past its end, which has nothing to score.
         let (start, end) = (
             share.start as usize,
             (share.end as usize).min(set.candidates.len()),
@@ -402,7 +403,7 @@ impl<S: Scorer> Ctx<S> {
         match set.candidates.get(start..end).filter(|a| !a.is_empty()) {
             Some(actions) => Ok(actions.to_vec()),
             None => Err(outcome(
-                "unavailable",
+                "skipped",
                 format!(
                     "the published set has {} candidates, the share starts at {start}",
                     set.candidates.len()

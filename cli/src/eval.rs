@@ -26,6 +26,8 @@ use serde::{Deserialize, Serialize};
 use verispace_common::selection::{self, Selection};
 use verispace_common::{Action, Observation};
 use verispace_nn::policy::BasePolicy;
+use verispace_sampler::augment::AugmentConfig;
+use verispace_sampler::policy::Proposal;
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::verispace::VeriSpace;
@@ -84,6 +86,14 @@ pub struct EvalOptions {
     /// candidates give). Cells of a rule other than the argmax carry it in their method name.
     #[arg(long, default_value = "argmax")]
     pub selection: Selection,
+    /// RoboMonkey's Gaussian augmentation of the verifier methods' candidates (the sampler's
+    /// `augmentation` with its default bounds and tolerances): this many initial samples at
+    /// `--temperature`, the rest of the `k` drawn from their per-dimension Gaussian with the
+    /// gripper by their majority vote, and the first sample executed unscored when they all
+    /// agree. 0 samples all `k` from the policy. Cells with it carry `+augmented-N` in their
+    /// method name.
+    #[arg(long, default_value_t = 0)]
+    pub augment: usize,
     /// Candidate counts of the k-scaling table, comma-separated.
     #[arg(long, value_delimiter = ',', default_value = "1,2,4,8,16,32")]
     pub ks: Vec<usize>,
@@ -120,7 +130,8 @@ fn default_workers() -> usize {
 /// One measured cell.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
-    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`.
+    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`, with `+augmented-N` and
+    /// the selection rule appended where the run had them (see [`Method::name`]).
     pub method: String,
     pub task: String,
     /// The simulator variant (`nominal` outside the out-of-distribution table).
@@ -140,34 +151,52 @@ pub struct Cell {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
 pub enum Method {
     Base,
-    Verifier(ModelVariant, Selection),
+    Verifier {
+        variant: ModelVariant,
+        selection: Selection,
+        /// Initial samples of the Gaussian augmentation; 0 when the `k` are all sampled.
+        augment: usize,
+    },
 }
 
 impl Method {
-    /// The name cells and tables carry: the verifier's, with the selection rule appended when
-    /// it is not the argmax (`verispace+gripper-majority`).
+    /// The name cells and tables carry: the verifier's, with the augmentation and the
+    /// selection rule appended when they are not the default
+    /// (`verispace+augmented-5+gripper-majority`).
     pub fn name(self) -> String {
-        let (variant, selection) = match self {
+        let (variant, selection, augment) = match self {
             Method::Base => return "base".into(),
-            Method::Verifier(variant, selection) => (variant, selection),
+            Method::Verifier {
+                variant,
+                selection,
+                augment,
+            } => (variant, selection, augment),
         };
-        let verifier = match variant {
+        let mut name = match variant {
             ModelVariant::Verispace => "verispace".into(),
             ModelVariant::NoDepth => "robomonkey".into(),
             v => format!("verispace-{}", v.slug()),
         };
-        match selection {
-            Selection::Argmax => verifier,
-            rule => format!("{verifier}+{rule}"),
+        if augment > 0 {
+            name += &format!("+augmented-{augment}");
         }
+        if selection != Selection::Argmax {
+            name += &format!("+{selection}");
+        }
+        name
     }
 
     /// The checkpoint directory of a verifier method under `models`.
     pub fn checkpoint(self, models: &Path) -> Option<PathBuf> {
         match self {
             Method::Base => None,
-            Method::Verifier(ModelVariant::Verispace, _) => Some(models.join("verispace")),
-            Method::Verifier(v, _) => Some(models.join(format!("verispace-{}", v.slug()))),
+            Method::Verifier {
+                variant: ModelVariant::Verispace,
+                ..
+            } => Some(models.join("verispace")),
+            Method::Verifier { variant, .. } => {
+                Some(models.join(format!("verispace-{}", variant.slug())))
+            }
         }
     }
 }
@@ -190,14 +219,23 @@ pub struct EpisodeResult {
     pub step_ms: Vec<f64>,
 }
 
+/// How a verifier method chooses each action: the verifier, its selection rule, and the
+/// Gaussian augmentation of the candidates when there is one.
+#[derive(Clone, Copy)]
+pub struct Chooser<'a> {
+    pub verifier: &'a VeriSpace,
+    pub selection: Selection,
+    pub augmentation: Option<&'a AugmentConfig>,
+}
+
 /// Runs one episode of `task` under `variant` from `seed`, choosing each action from `k`
-/// samples at `temperature` with a verifier and a selection rule, or greedily with the policy
-/// alone when `verifier` is `None`.
+/// candidates (samples at `temperature`, or their augmentation) with a verifier and a
+/// selection rule, or greedily with the policy alone when `chooser` is `None`.
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     env: &EnvConfig,
     policy: &BasePolicy,
-    verifier: Option<(&VeriSpace, Selection)>,
+    chooser: Option<Chooser>,
     k: usize,
     temperature: f32,
     task: Task,
@@ -209,13 +247,36 @@ pub fn run_episode(
     let mut step_ms = Vec::new();
     while !episode.done() {
         let frame = episode.render();
-        let observation = verifier.map(|_| episode.observation("eval", &frame, 0));
+        let observation = chooser.map(|_| episode.observation("eval", &frame, 0));
         let started = Instant::now();
         let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-        let action: Action = match (verifier, observation) {
-            (Some((verifier, selection)), Some(observation)) => {
-                let candidates = policy.sample(&input, k, temperature, rng)?;
-                verifier_choice(verifier, selection, &observation, &candidates)?
+        let action: Action = match (chooser, observation) {
+            (Some(chooser), Some(observation)) => {
+                let proposal = match chooser.augmentation {
+                    Some(augmentation) => {
+                        let initial = policy.sample(
+                            &input,
+                            augmentation.initial_samples,
+                            temperature,
+                            rng,
+                        )?;
+                        augmentation.augment(&initial, k, rng)
+                    }
+                    None => Proposal {
+                        candidates: policy.sample(&input, k, temperature, rng)?,
+                        skip_verification: false,
+                    },
+                };
+                if proposal.skip_verification {
+                    proposal.candidates[0]
+                } else {
+                    verifier_choice(
+                        chooser.verifier,
+                        chooser.selection,
+                        &observation,
+                        &proposal.candidates,
+                    )?
+                }
             }
             _ => policy.sample(&input, 1, 0.0, rng)?[0],
         };
@@ -299,7 +360,11 @@ fn median(mut xs: Vec<f64>) -> f64 {
 /// The cells each table needs, as `(method, variant, k)`.
 fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
     use ModelVariant::*;
-    let verifier = |variant| Method::Verifier(variant, options.selection);
+    let verifier = |variant| Method::Verifier {
+        variant,
+        selection: options.selection,
+        augment: options.augment,
+    };
     let mut out = Vec::new();
     for table in &options.tables {
         match table {
@@ -359,6 +424,11 @@ fn read_cells(paths: &[PathBuf]) -> anyhow::Result<Vec<Cell>> {
 /// found in the `--reuse` files.
 pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
+    // The sampler's augmentation with its defaults; the draws come from each episode's stream.
+    let augmentation = (options.augment > 0).then(|| AugmentConfig {
+        initial_samples: options.augment,
+        ..AugmentConfig::default()
+    });
     let device = Device::Cpu;
     let plan = plan(options);
     let mut distinct: Vec<(Method, Variant, usize)> = Vec::new();
@@ -425,7 +495,11 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                 let r = run_episode(
                     &EnvConfig::default(),
                     &policy,
-                    verifiers.get(method).map(|v| (v, options.selection)),
+                    verifiers.get(method).map(|verifier| Chooser {
+                        verifier,
+                        selection: options.selection,
+                        augmentation: augmentation.as_ref(),
+                    }),
                     *k,
                     options.temperature,
                     *task,
@@ -634,6 +708,7 @@ mod tests {
             models: "models".into(),
             temperature: 1.0,
             selection: Selection::Argmax,
+            augment: 0,
             ks: vec![1, 2, 4, 8, 16, 32],
             workers: 1,
             json: None,
@@ -647,7 +722,11 @@ mod tests {
         assert!(plan
             .iter()
             .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));
-        let no_depth = |rule| Method::Verifier(ModelVariant::NoDepth, rule);
+        let no_depth = |selection| Method::Verifier {
+            variant: ModelVariant::NoDepth,
+            selection,
+            augment: 0,
+        };
         assert_eq!(
             no_depth(Selection::GripperMajority).checkpoint(Path::new("models")),
             Some(PathBuf::from("models/verispace-no-depth"))
@@ -656,6 +735,16 @@ mod tests {
         assert_eq!(
             no_depth(Selection::GripperMajority).name(),
             "robomonkey+gripper-majority"
+        );
+        let augmented = Method::Verifier {
+            variant: ModelVariant::Verispace,
+            selection: Selection::GripperMajority,
+            augment: 5,
+        };
+        assert_eq!(augmented.name(), "verispace+augmented-5+gripper-majority");
+        assert_eq!(
+            augmented.checkpoint(Path::new("models")),
+            Some(PathBuf::from("models/verispace"))
         );
         assert_eq!(Method::Base.checkpoint(Path::new("m")), None);
     }

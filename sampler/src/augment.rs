@@ -11,7 +11,7 @@ use std::sync::Mutex;
 use futures::future::BoxFuture;
 use futures::FutureExt;
 use rand::rngs::StdRng;
-use rand::SeedableRng;
+use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 use verispace_common::action::GRIPPER;
@@ -51,6 +51,78 @@ impl Default for AugmentConfig {
     }
 }
 
+impl AugmentConfig {
+    /// Checks what the augmentation needs: an initial sample, ordered bounds.
+    pub fn check(&self) -> Result<(), AugmentConfigError> {
+        if self.initial_samples == 0 {
+            return Err(AugmentConfigError::NoInitialSamples);
+        }
+        for dim in 0..6 {
+            if !(self.lower[dim] <= self.upper[dim]) {
+                return Err(AugmentConfigError::Bounds {
+                    dim,
+                    lower: self.lower[dim],
+                    upper: self.upper[dim],
+                });
+            }
+        }
+        Ok(())
+    }
+
+    /// Builds the candidate set of at most `k` from the initial samples, drawing from `rng`.
+    pub fn augment(&self, initial: &[Action], k: usize, rng: &mut impl Rng) -> Proposal {
+        let first = initial[0];
+        if initial
+            .iter()
+            .all(|a| a.max_abs_diff(&first) <= self.agreement_tolerance)
+        {
+            return Proposal {
+                candidates: vec![first],
+                skip_verification: true,
+            };
+        }
+        let mut candidates: Vec<Action> = Vec::with_capacity(k);
+        let push_unique = |cands: &mut Vec<Action>, a: Action| {
+            if cands.len() < k
+                && !cands
+                    .iter()
+                    .any(|b| b.max_abs_diff(&a) <= self.dedup_tolerance)
+            {
+                cands.push(a);
+            }
+        };
+        for a in initial {
+            push_unique(&mut candidates, *a);
+        }
+        let n = initial.len() as f32;
+        let mut normals = Vec::with_capacity(6);
+        for d in 0..6 {
+            let mean = initial.iter().map(|a| a.0[d]).sum::<f32>() / n;
+            let var = initial.iter().map(|a| (a.0[d] - mean).powi(2)).sum::<f32>() / n;
+            normals.push(Normal::new(mean, var.sqrt()).expect("finite mean, non-negative std"));
+        }
+        let closed = initial.iter().filter(|a| a.0[GRIPPER] < 0.5).count();
+        // Ties keep the gripper open: opening is the recoverable mistake.
+        let gripper = if 2 * closed > initial.len() { 0.0 } else { 1.0 };
+        // Bounded: with zero variance every draw is a duplicate.
+        for _ in 0..(k * 20) {
+            if candidates.len() >= k {
+                break;
+            }
+            let mut a = [0.0; 7];
+            for d in 0..6 {
+                a[d] = normals[d].sample(rng).clamp(self.lower[d], self.upper[d]);
+            }
+            a[GRIPPER] = gripper;
+            push_unique(&mut candidates, Action(a));
+        }
+        Proposal {
+            candidates,
+            skip_verification: false,
+        }
+    }
+}
+
 /// Why an augmentation config is unusable.
 #[derive(Debug, thiserror::Error)]
 pub enum AugmentConfigError {
@@ -72,18 +144,7 @@ pub struct Augmented<P> {
 
 impl<P: Policy> Augmented<P> {
     pub fn new(inner: P, config: AugmentConfig) -> Result<Self, AugmentConfigError> {
-        if config.initial_samples == 0 {
-            return Err(AugmentConfigError::NoInitialSamples);
-        }
-        for dim in 0..6 {
-            if !(config.lower[dim] <= config.upper[dim]) {
-                return Err(AugmentConfigError::Bounds {
-                    dim,
-                    lower: config.lower[dim],
-                    upper: config.upper[dim],
-                });
-            }
-        }
+        config.check()?;
         let rng = match config.seed {
             Some(s) => StdRng::seed_from_u64(s),
             None => StdRng::from_os_rng(),
@@ -97,59 +158,10 @@ impl<P: Policy> Augmented<P> {
         })
     }
 
-    /// Builds the candidate set from the initial samples; pure apart from the random draws.
+    /// Builds the candidate set from the initial samples with the wrapper's random draws.
     pub fn augment(&self, initial: &[Action], k: usize) -> Proposal {
-        let c = &self.config;
-        let first = initial[0];
-        if initial
-            .iter()
-            .all(|a| a.max_abs_diff(&first) <= c.agreement_tolerance)
-        {
-            return Proposal {
-                candidates: vec![first],
-                skip_verification: true,
-            };
-        }
-        let mut candidates: Vec<Action> = Vec::with_capacity(k);
-        let push_unique = |cands: &mut Vec<Action>, a: Action| {
-            if cands.len() < k
-                && !cands
-                    .iter()
-                    .any(|b| b.max_abs_diff(&a) <= c.dedup_tolerance)
-            {
-                cands.push(a);
-            }
-        };
-        for a in initial {
-            push_unique(&mut candidates, *a);
-        }
-        let n = initial.len() as f32;
-        let mut normals = Vec::with_capacity(6);
-        for d in 0..6 {
-            let mean = initial.iter().map(|a| a.0[d]).sum::<f32>() / n;
-            let var = initial.iter().map(|a| (a.0[d] - mean).powi(2)).sum::<f32>() / n;
-            normals.push(Normal::new(mean, var.sqrt()).expect("finite mean, non-negative std"));
-        }
-        let closed = initial.iter().filter(|a| a.0[GRIPPER] < 0.5).count();
-        // Ties keep the gripper open: opening is the recoverable mistake.
-        let gripper = if 2 * closed > initial.len() { 0.0 } else { 1.0 };
         let mut rng = self.rng.lock().expect("rng lock");
-        // Bounded: with zero variance every draw is a duplicate.
-        for _ in 0..(k * 20) {
-            if candidates.len() >= k {
-                break;
-            }
-            let mut a = [0.0; 7];
-            for d in 0..6 {
-                a[d] = normals[d].sample(&mut *rng).clamp(c.lower[d], c.upper[d]);
-            }
-            a[GRIPPER] = gripper;
-            push_unique(&mut candidates, Action(a));
-        }
-        Proposal {
-            candidates,
-            skip_verification: false,
-        }
+        self.config.augment(initial, k, &mut *rng)
     }
 }
 

@@ -1,6 +1,7 @@
 //! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
 //! the documented fields, the Markdown has its tables, the plot is a PNG, and `--reuse` takes
-//! cells from that JSON instead of running them, except those of another selection rule.
+//! cells from that JSON instead of running them, except those of another selection rule or
+//! with augmented candidates.
 
 use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
 use verispace_common::selection::Selection;
@@ -22,6 +23,7 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         models: root.join("models"),
         temperature: 1.0,
         selection: Selection::Argmax,
+        augment: 0,
         ks: vec![1, 2],
         workers: 2,
         json: Some(root.join("eval.json")),
@@ -125,6 +127,20 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         ]
     );
     assert_eq!(majority.cells[0], report.cells[0]);
+    // So does the Gaussian augmentation of the candidates.
+    let augmented = eval(&EvalOptions {
+        tables: vec![Table::Main],
+        augment: 3,
+        reuse: vec![root.join("eval.json")],
+        ..quiet.clone()
+    })
+    .unwrap();
+    let methods: Vec<&str> = augmented.cells.iter().map(|c| c.method.as_str()).collect();
+    assert_eq!(
+        methods,
+        ["base", "robomonkey+augmented-3", "verispace+augmented-3"]
+    );
+    assert!(augmented.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

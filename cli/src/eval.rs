@@ -186,6 +186,24 @@ impl Method {
         name
     }
 
+    /// How the method chooses among its candidates: the selection rule, and the sampler's
+    /// augmentation with its defaults when the method has one (the draws come from each
+    /// episode's stream). The base policy has neither.
+    pub fn choice(self) -> (Selection, Option<AugmentConfig>) {
+        match self {
+            Method::Base => (Selection::Argmax, None),
+            Method::Verifier {
+                selection, augment, ..
+            } => (
+                selection,
+                (augment > 0).then(|| AugmentConfig {
+                    initial_samples: augment,
+                    ..AugmentConfig::default()
+                }),
+            ),
+        }
+    }
+
     /// The checkpoint directory of a verifier method under `models`.
     pub fn checkpoint(self, models: &Path) -> Option<PathBuf> {
         match self {
@@ -424,11 +442,6 @@ fn read_cells(paths: &[PathBuf]) -> anyhow::Result<Vec<Cell>> {
 /// found in the `--reuse` files.
 pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
-    // The sampler's augmentation with its defaults; the draws come from each episode's stream.
-    let augmentation = (options.augment > 0).then(|| AugmentConfig {
-        initial_samples: options.augment,
-        ..AugmentConfig::default()
-    });
     let device = Device::Cpu;
     let plan = plan(options);
     let mut distinct: Vec<(Method, Variant, usize)> = Vec::new();
@@ -487,6 +500,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                 continue;
             }
             bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
+            let (selection, augmentation) = method.choice();
             let results = run_episodes(options.episodes, options.workers, |i| {
                 let seed = EVAL_FIRST_SEED + i as u64;
                 // One stream per episode, so no result depends on the other cells, the other
@@ -497,7 +511,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                     &policy,
                     verifiers.get(method).map(|verifier| Chooser {
                         verifier,
-                        selection: options.selection,
+                        selection,
                         augmentation: augmentation.as_ref(),
                     }),
                     *k,
@@ -742,6 +756,10 @@ mod tests {
             augment: 5,
         };
         assert_eq!(augmented.name(), "verispace+augmented-5+gripper-majority");
+        let (selection, augmentation) = augmented.choice();
+        assert_eq!(selection, Selection::GripperMajority);
+        assert_eq!(augmentation.map(|a| a.initial_samples), Some(5));
+        assert!(Method::Base.choice().1.is_none());
         assert_eq!(
             augmented.checkpoint(Path::new("models")),
             Some(PathBuf::from("models/verispace"))

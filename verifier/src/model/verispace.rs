@@ -513,19 +513,20 @@ impl VeriSpace {
     ) -> Result<Tensor> {
         let n = points.points.len();
         let ee = state.ee_position;
+        // Without any valid patch nothing is masked: every point is then the end effector.
+        let any_valid = points.valid.iter().any(|&v| v);
         let mut flat = Vec::with_capacity(3 * n);
         let mut mask = Vec::with_capacity(n);
         for (p, &valid) in points.points.iter().zip(&points.valid) {
             flat.extend(if valid { *p } else { ee });
-            mask.push(if valid { 0.0 } else { f32::NEG_INFINITY });
+            mask.push(if valid || !any_valid {
+                0.0
+            } else {
+                f32::NEG_INFINITY
+            });
         }
         let mask = Tensor::from_vec(mask, (1, 1, n), &self.device)?;
-        let any_valid = points.valid.iter().any(|&v| v);
-        let probs = if any_valid {
-            candle_nn::ops::softmax(&logits.broadcast_add(&mask)?, D::Minus1)?
-        } else {
-            candle_nn::ops::softmax(logits, D::Minus1)?
-        };
+        let probs = candle_nn::ops::softmax(&logits.broadcast_add(&mask)?, D::Minus1)?;
         let located = probs
             .squeeze(0)?
             .matmul(&Tensor::from_vec(flat, (n, 3), &self.device)?)?;

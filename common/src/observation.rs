@@ -142,7 +142,9 @@ pub struct Observation {
     pub v: u32,
     /// The robot's id; must equal the `{robot}` chunk of the key it is published on.
     pub robot: String,
-    /// Step counter, increasing within an episode; the action for this observation carries it.
+    /// Step counter, increasing from one observation to the next; the action for this
+    /// observation carries it. A robot that restarts may count from 0 again: the fabric tells
+    /// the restart from a late duplicate of an old step by `stamp_ns`.
     pub step: u64,
     /// Capture time, nanoseconds since the UNIX epoch (robot clock).
     pub stamp_ns: u64,

@@ -51,11 +51,18 @@ pub type PrepareFn<T> =
 
 type Pending<T> = Shared<BoxFuture<'static, Result<Arc<T>, PrepareError>>>;
 
+/// One cached observation: its step, its capture time and the work on it.
+struct Slot<T> {
+    step: u64,
+    stamp_ns: u64,
+    pending: Pending<T>,
+}
+
 /// Bounded cache of prepared observations, keyed by robot and step.
 pub struct ObservationCache<T> {
     /// Per robot, the most recent steps in arrival order; bounded by `keep` so a robot that
     /// publishes faster than it is served cannot grow memory.
-    slots: Mutex<HashMap<String, VecDeque<(u64, Pending<T>)>>>,
+    slots: Mutex<HashMap<String, VecDeque<Slot<T>>>>,
     /// Woken on every insertion, for queries that overtook the publication.
     arrived: Notify,
     keep: usize,
@@ -84,8 +91,14 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
     }
 
     /// Starts preparing `obs` (already validated) and remembers the result.
+    ///
+    /// A robot that restarts counts its steps from 0 again. An observation of a lower step
+    /// than the robot's newest cached one but captured after it is such a restart (a late
+    /// duplicate of an old step was captured before), and the robot's cached steps are
+    /// forgotten: they belong to the previous run, and keeping them would both answer the new
+    /// run's steps with the old run's observations and evict every new, lower step on arrival.
     pub fn offer(&self, obs: Observation) {
-        let (robot, step) = (obs.robot.clone(), obs.step);
+        let (robot, step, stamp_ns) = (obs.robot.clone(), obs.step, obs.stamp_ns);
         let work = (self.prepare)(Arc::new(obs));
         let handle = tokio::spawn(work);
         let (r, s) = (robot.clone(), step);
@@ -108,16 +121,29 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
         .shared();
         {
             let mut slots = self.slots.lock().expect("cache lock");
-            let q = slots.entry(robot).or_default();
-            q.retain(|(st, _)| *st != step);
-            q.push_back((step, pending));
+            let q = slots.entry(robot.clone()).or_default();
+            let newest = q.iter().max_by_key(|slot| slot.step);
+            if newest.is_some_and(|n| step < n.step && stamp_ns > n.stamp_ns) {
+                tracing::info!(
+                    %robot,
+                    step,
+                    "the robot counts its steps again from a lower one: forgetting its cached steps"
+                );
+                q.clear();
+            }
+            q.retain(|slot| slot.step != step);
+            q.push_back(Slot {
+                step,
+                stamp_ns,
+                pending,
+            });
             while q.len() > self.keep {
                 // Evict the oldest step, not the oldest arrival: a late duplicate of an old
                 // step must not push out the newest.
                 let oldest = q
                     .iter()
                     .enumerate()
-                    .min_by_key(|(_, (st, _))| *st)
+                    .min_by_key(|(_, slot)| slot.step)
                     .map(|(i, _)| i);
                 if let Some(i) = oldest {
                     q.remove(i);
@@ -132,8 +158,8 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
         slots
             .get(robot)?
             .iter()
-            .find(|(s, _)| *s == step)
-            .map(|(_, p)| p.clone())
+            .find(|slot| slot.step == step)
+            .map(|slot| slot.pending.clone())
     }
 
     /// The prepared value for `robot`'s `step`: from the cache, after waiting up to
@@ -249,5 +275,81 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
                 }
             }
         }))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::observation::{Camera, Depth, Intrinsics, RobotState};
+
+    fn observation(step: u64, stamp_ns: u64) -> Observation {
+        Observation {
+            v: protocol::PROTOCOL_VERSION,
+            robot: "r".into(),
+            step,
+            stamp_ns,
+            instruction: "put carrot on plate".into(),
+            camera: Camera {
+                width: 1,
+                height: 1,
+                rgb: vec![0; 3],
+                depth: Depth::from_metres(&[1.0]),
+                intrinsics: Intrinsics {
+                    fx: 1.0,
+                    fy: 1.0,
+                    cx: 0.5,
+                    cy: 0.5,
+                },
+                extrinsics: [0.0; 16],
+            },
+            wrist_camera: None,
+            state: RobotState {
+                ee_position: [0.0; 3],
+                ee_orientation: [0.0, 0.0, 0.0, 1.0],
+                gripper: 1.0,
+            },
+        }
+    }
+
+    /// A cache whose prepared value is the observation's capture time.
+    fn stamps(keep: usize) -> Arc<ObservationCache<u64>> {
+        ObservationCache::new(
+            keep,
+            Limits::default(),
+            Arc::new(|obs: Arc<Observation>| async move { Ok(Arc::new(obs.stamp_ns)) }.boxed()),
+        )
+    }
+
+    async fn stamp_of(cache: &ObservationCache<u64>, step: u64) -> Option<u64> {
+        Some(*cache.lookup("r", step)?.await.ok()?)
+    }
+
+    #[tokio::test]
+    async fn a_late_duplicate_is_evicted_and_a_restarted_robot_starts_afresh() {
+        let cache = stamps(3);
+        for (step, stamp) in [(10, 100), (11, 110), (12, 120)] {
+            cache.offer(observation(step, stamp));
+        }
+        // An old step arriving late (captured before the cached ones) is the one evicted.
+        cache.offer(observation(5, 50));
+        assert_eq!(stamp_of(&cache, 5).await, None);
+        assert_eq!(stamp_of(&cache, 10).await, Some(100));
+
+        // The robot restarts and counts from 0: its new steps are kept, the old run's are gone,
+        // so the new run's step 11 is never answered with the old run's observation.
+        cache.offer(observation(0, 200));
+        assert_eq!(stamp_of(&cache, 0).await, Some(200));
+        assert_eq!(stamp_of(&cache, 12).await, None);
+        for (step, stamp) in [(1, 210), (2, 220), (3, 230)] {
+            cache.offer(observation(step, stamp));
+        }
+        assert_eq!(
+            stamp_of(&cache, 0).await,
+            None,
+            "evicted as the oldest of four"
+        );
+        assert_eq!(stamp_of(&cache, 3).await, Some(230));
+        assert_eq!(stamp_of(&cache, 11).await, None);
     }
 }

@@ -274,9 +274,12 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
                 let found = keys::parse_stored_observation(query.key_expr().as_str()).and_then(
                     |(robot, step)| {
                         let store = shared.store.lock().expect("store lock");
+                        // The newest arrival of the step: a robot that restarted counts its
+                        // steps again from 0, and its earlier run's may still be stored.
                         store
                             .get(robot)?
                             .iter()
+                            .rev()
                             .find(|(s, _)| *s == step)
                             .map(|(_, b)| b.clone())
                     },

@@ -6,8 +6,11 @@
 //! in a deployment. The robot then runs the same seeded episodes of every task twice: first
 //! with the coordinator asking for one greedy candidate (`k = 1`, temperature 0: the base
 //! policy alone, through the same fabric), then with `k` candidates at temperature 1 ranked by
-//! the verifier. It prints each task's success for both and the robot-side step latency, and
-//! stops every process with SIGTERM when it finishes or on Ctrl-C.
+//! the verifier. By default the VeriSpace run uses the configuration that measured best in
+//! `verispace eval`: the sampler's Gaussian augmentation of five samples and the gripper vote.
+//! It prints each task's success for both, the robot-side step latency and how the
+//! coordinator answered the steps, and stops every process with SIGTERM when it finishes or
+//! on Ctrl-C.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -16,9 +19,10 @@ use std::time::Duration;
 use anyhow::Context;
 use tokio_util::sync::CancellationToken;
 use verispace_common::net::ZenohSettings;
+use verispace_common::selection::Selection;
 use verispace_sim::{Task, Variant};
 
-use crate::launch::{self, free_http_addr, workspace_bin, Router, Spawned};
+use crate::launch::{self, free_http_addr, http_get, metric, workspace_bin, Router, Spawned};
 
 /// How long a process may take to become ready.
 const START: Duration = Duration::from_secs(120);
@@ -50,6 +54,17 @@ pub struct DemoOptions {
     /// Candidates per step in the VeriSpace run.
     #[arg(long, default_value_t = 8)]
     pub k: u32,
+    /// The sampler's Gaussian augmentation (RoboMonkey's): this many samples from the policy,
+    /// the rest of the `k` drawn from their per-dimension Gaussian with the gripper by their
+    /// majority, and the first sample executed unscored when they all agree. 0 samples all `k`
+    /// from the policy. The base run is the same either way: its greedy samples agree, so the
+    /// sampler answers with the policy's one action.
+    #[arg(long, default_value_t = 5)]
+    pub augment: usize,
+    /// How the coordinator picks from the scores in the VeriSpace run: `gripper-majority` (the
+    /// highest score among the candidates with the most common gripper command) or `argmax`.
+    #[arg(long, default_value = "gripper-majority")]
+    pub selection: Selection,
     /// Where the coordinator serves `/metrics`, `/health` and `/ready`.
     #[arg(long, default_value = "127.0.0.1:9100")]
     pub metrics: SocketAddr,
@@ -63,7 +78,14 @@ pub struct RunResult {
     /// Median robot-side round trip of a step, milliseconds.
     pub p50_step_ms: f64,
     pub steps: usize,
+    /// The coordinator's steps by outcome (`verispace_steps_total`): verified, skipped (the
+    /// sampler's samples agreed), degraded, fallback. They include the readiness probe the
+    /// robot publishes before its first episode, answered but not stepped.
+    pub outcomes: std::collections::BTreeMap<String, u64>,
 }
+
+/// The outcomes of `verispace_steps_total`, in the order the table shows them.
+const OUTCOMES: [&str; 4] = ["verified", "skipped", "degraded", "fallback"];
 
 /// Both runs.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -72,6 +94,8 @@ pub struct DemoReport {
     pub verispace: RunResult,
     pub k: u32,
     pub replicas: usize,
+    pub augment: usize,
+    pub selection: Selection,
 }
 
 fn set(args: &mut Vec<String>, value: String) {
@@ -119,11 +143,13 @@ fn coordinator_args(
     options: &DemoOptions,
     k: u32,
     temperature: f32,
+    selection: Selection,
 ) -> Vec<String> {
     let mut args = router.overrides();
     set(&mut args, format!(r#"http_addr="{}""#, options.metrics));
     set(&mut args, format!("k={k}"));
     set(&mut args, format!("temperature={temperature}"));
+    set(&mut args, format!(r#"selection="{selection}""#));
     // The tiny models on a CPU: generous, so a slow step is measured rather than replaced by
     // the fallback.
     set(&mut args, "step_deadline_ms=5000".into());
@@ -162,6 +188,7 @@ async fn run_robot(
         per_task: summary.per_task,
         p50_step_ms: times.get(times.len() / 2).copied().unwrap_or(0.0) as f64,
         steps: times.len(),
+        outcomes: Default::default(),
     })
 }
 
@@ -195,6 +222,12 @@ pub async fn demo(
         &mut args,
         format!(r#"policy.native.checkpoint="{}""#, options.policy.display()),
     );
+    if options.augment > 0 {
+        set(
+            &mut args,
+            format!("augmentation.initial_samples={}", options.augment),
+        );
+    }
     procs
         .0
         .push(start("sampler", "verispace-sampler", args, http).await?);
@@ -213,15 +246,15 @@ pub async fn demo(
     }
 
     let mut results = Vec::new();
-    for (label, k, temperature) in [
-        ("base (k = 1, greedy)", 1, 0.0),
-        ("VeriSpace", options.k, 1.0),
+    for (label, k, temperature, selection) in [
+        ("base (k = 1, greedy)", 1, 0.0, Selection::Argmax),
+        ("VeriSpace", options.k, 1.0, options.selection),
     ] {
         let name = format!("coordinator (k = {k})");
         let coordinator = start(
             &name,
             "verispace-coordinator",
-            coordinator_args(&router, options, k, temperature),
+            coordinator_args(&router, options, k, temperature, selection),
             options.metrics,
         )
         .await?;
@@ -230,7 +263,7 @@ pub async fn demo(
             "running {label}: {} episodes per task; metrics at http://{}/metrics",
             options.episodes, options.metrics
         );
-        let result = tokio::select! {
+        let mut result = tokio::select! {
             r = run_robot(&router, options, &shutdown) => r.context("the simulated robot")?,
             _ = shutdown.cancelled() => {
                 println!("interrupted; stopping every process");
@@ -241,6 +274,14 @@ pub async fn demo(
         if shutdown.is_cancelled() {
             procs.stop();
             anyhow::bail!("interrupted");
+        }
+        let (_, text) = http_get(options.metrics, "/metrics")
+            .await
+            .context("the coordinator's /metrics did not answer")?;
+        for outcome in OUTCOMES {
+            let steps = metric(&text, "verispace_steps_total", &[("outcome", outcome)])
+                .with_context(|| format!("no verispace_steps_total{{outcome={outcome:?}}}"))?;
+            result.outcomes.insert(outcome.into(), steps as u64);
         }
         // The next run gets a coordinator of its own.
         if let Some(mut c) = procs.0.pop() {
@@ -256,15 +297,21 @@ pub async fn demo(
         verispace,
         k: options.k,
         replicas: options.replicas,
+        augment: options.augment,
+        selection: options.selection,
     })
 }
 
 impl DemoReport {
     /// The results as a Markdown table.
     pub fn table(&self) -> String {
+        let augmentation = match self.augment {
+            0 => String::new(),
+            n => format!(", augmented from {n} samples"),
+        };
         let mut out = format!(
-            "| task | base (k = 1) | VeriSpace (k = {}, {} replicas) |\n|---|---|---|\n",
-            self.k, self.replicas
+            "| task | base (k = 1) | VeriSpace (k = {}, {} replicas{augmentation}, {}) |\n|---|---|---|\n",
+            self.k, self.replicas, self.selection
         );
         let cell = |r: &RunResult, task: &str| match r.per_task.get(task) {
             Some((s, n)) => format!("{s}/{n}"),
@@ -292,6 +339,17 @@ impl DemoReport {
         out += &format!(
             "| p50 step (robot round trip) | {:.0} ms | {:.0} ms |\n",
             self.base.p50_step_ms, self.verispace.p50_step_ms
+        );
+        let outcomes = |r: &RunResult| {
+            OUTCOMES
+                .map(|o| r.outcomes.get(o).copied().unwrap_or(0).to_string())
+                .join(" / ")
+        };
+        out += &format!(
+            "| steps {} | {} | {} |\n",
+            OUTCOMES.join(" / "),
+            outcomes(&self.base),
+            outcomes(&self.verispace)
         );
         out
     }

@@ -11,8 +11,8 @@ use zenoh::qos::CongestionControl;
 use zenoh::sample::Sample;
 
 pub use verispace_cli::launch::{
-    free_http_addr, free_port, http_get, synthetic_observation as test_observation, workspace_bin,
-    Router, Spawned,
+    free_http_addr, free_port, http_get, metric, synthetic_observation as test_observation,
+    workspace_bin, Router, Spawned,
 };
 
 /// Waits for `/ready`, failing the test with the process's log otherwise.
@@ -57,30 +57,6 @@ pub fn argmax(scores: &[Option<f32>]) -> usize {
                 .then(b.cmp(&a))
         })
         .expect("at least one candidate")
-}
-
-/// The value of the sample `name{labels}` in Prometheus text, if present.
-pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> Option<f64> {
-    text.lines()
-        .filter(|l| !l.starts_with('#'))
-        .find_map(|line| {
-            let (series, value) = line.rsplit_once(' ')?;
-            let (n, rest) = match series.find('{') {
-                Some(i) => (&series[..i], &series[i..]),
-                None => (series, ""),
-            };
-            if n != name {
-                return None;
-            }
-            let all = labels
-                .iter()
-                .all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")));
-            if all {
-                value.parse().ok()
-            } else {
-                None
-            }
-        })
 }
 
 /// Scrapes `/metrics`.

@@ -1,12 +1,14 @@
 //! `verispace demo` end to end with untrained checkpoints: every process starts, the simulated
-//! robot runs both the base and the VeriSpace episodes through the fabric, the coordinator's
-//! `/metrics` is where the demo says, and nothing is left running afterwards.
+//! robot runs both the base and the VeriSpace episodes through the fabric, the sampler's
+//! augmentation is on, the coordinator's `/metrics` is where the demo says, and nothing is
+//! left running afterwards.
 
 use std::time::Duration;
 
 use tokio_util::sync::CancellationToken;
 use verispace_cli::demo::{demo, DemoOptions};
 use verispace_cli::launch::free_http_addr;
+use verispace_common::selection::Selection;
 use verispace_sim::Task;
 use verispace_tests::fixtures::{random_policy_checkpoint, random_verifier_checkpoint};
 
@@ -23,6 +25,8 @@ async fn the_demo_runs_base_and_verispace_through_the_fabric_and_stops_everythin
         verifier: root.join("verispace"),
         replicas: 2,
         k: 4,
+        augment: 3,
+        selection: Selection::GripperMajority,
         metrics,
     };
     let report = tokio::time::timeout(
@@ -39,9 +43,34 @@ async fn the_demo_runs_base_and_verispace_through_the_fabric_and_stops_everythin
             "{report:?}"
         );
         assert!(run.steps > 0 && run.p50_step_ms > 0.0, "{report:?}");
+        // The coordinator answered every step the robot took and the readiness probe the robot
+        // publishes before its first episode.
+        assert!(
+            run.outcomes.values().sum::<u64>() > run.steps as u64,
+            "{report:?}"
+        );
+        // Nothing fell back. The VeriSpace run's robot counts its steps from 0 again, as the
+        // base run's did, and the sampler and the replicas, still running, must not take its
+        // steps for the base run's (they did once, and 57 of its 61 steps fell back).
+        assert_eq!(run.outcomes["fallback"], 0, "{report:?}");
     }
+    // Greedy samples agree, so the augmented sampler answers the base run's steps with the
+    // policy's one action, unscored; the random policy's samples at temperature 1 do not.
+    assert_eq!(
+        report.base.outcomes["skipped"],
+        report.base.outcomes.values().sum::<u64>(),
+        "{report:?}"
+    );
+    assert!(report.verispace.outcomes["verified"] > 0, "{report:?}");
     let table = report.table();
-    assert!(table.contains("| carrot |") && table.contains("VeriSpace (k = 4, 2 replicas)"));
+    assert!(
+        table.contains("| carrot |")
+            && table.contains(
+                "VeriSpace (k = 4, 2 replicas, augmented from 3 samples, gripper-majority)"
+            )
+            && table.contains("| steps verified / skipped / degraded / fallback |"),
+        "{table}"
+    );
     // Every process is gone: the coordinator's port answers no more.
     assert!(
         verispace_cli::launch::http_get(metrics, "/health")

@@ -35,8 +35,9 @@ pub enum RobotError {
 
 /// A robot connected to the fabric.
 ///
-/// Its step ids keep increasing across episodes: the fabric's observation caches key on
-/// `(robot, step)`, so a new episode must not reuse the ids of the last one.
+/// Its step ids keep increasing across episodes, as `docs/protocol.md` asks: the fabric's
+/// observation caches key on `(robot, step)`. A new `FabricRobot` counts from 0 again, which
+/// the fabric takes for a restarted robot by the later capture times.
 pub struct FabricRobot {
     id: String,
     next_step: std::sync::atomic::AtomicU64,

@@ -1,0 +1,114 @@
+#!/usr/bin/env bash
+# Trains the base policy from nothing on the current simulator: expert demonstrations, behaviour
+# cloning, then DAgger rounds (the policy drives, the expert labels the states it visits), each
+# fine-tuning the previous checkpoint at a lower learning rate. Ends with the policy's greedy
+# success per task from `verispace bench sim`.
+#
+#   deploy/reproduce-policy.sh [--work DIR] [--demos N] [--steps N] [--rounds N]
+#                              [--round-steps N] [--dagger-episodes N] [--bench-episodes N]
+#
+#   --work DIR            where the data, the checkpoint (DIR/policy) and the logs go
+#                         (default data/policy-repro; an existing DIR/policy is resumed)
+#   --demos N             expert demonstrations per task (default 250)
+#   --steps N             behaviour-cloning steps on the demonstrations at lr 1e-3 (default 12000)
+#   --rounds N            DAgger rounds after it (default 2)
+#   --round-steps N       training steps per DAgger round at lr 3e-4 (default 2000)
+#   --dagger-episodes N   DAgger episodes per task per round (default 80)
+#   --bench-episodes N    greedy evaluation episodes per task at the end (default 50; 0 skips it)
+#
+# With the defaults it takes about 80 minutes on two cores, most of it the first training run
+# (about 4 minutes per 1 000 steps); DAgger collections run as two processes of two tasks each.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+work=data/policy-repro
+demos=250
+steps=12000
+rounds=2
+round_steps=2000
+dagger_episodes=80
+bench_episodes=50
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --work) work="$2"; shift 2 ;;
+    --demos) demos="$2"; shift 2 ;;
+    --steps) steps="$2"; shift 2 ;;
+    --rounds) rounds="$2"; shift 2 ;;
+    --round-steps) round_steps="$2"; shift 2 ;;
+    --dagger-episodes) dagger_episodes="$2"; shift 2 ;;
+    --bench-episodes) bench_episodes="$2"; shift 2 ;;
+    -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
+    *) echo "unknown option $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
+
+cargo build --release --bin verispace
+verispace=target/release/verispace
+ckpt="$work/policy"
+mkdir -p "$work"
+say() { echo "[$(date -u +%H:%M:%S)] $*"; }
+
+# The demonstrations come from the training seeds 0..N; evaluation seeds start at 1 000 000.
+if [ ! -f "$work/demos/spoon.hdf5" ]; then
+  say "collecting $demos demonstrations per task into $work/demos"
+  "$verispace" collect --episodes "$demos" --out "$work/demos"
+fi
+
+# Every run writes a checkpoint each 1 000 steps and `--resume` continues from the last one,
+# so an interrupted reproduction picks up where it stopped.
+train() {
+  local data="$1" total="$2" lr="$3" decay="$4"
+  local resume=()
+  if [ -f "$ckpt/train_state.json" ]; then
+    local done_steps
+    done_steps=$(sed -n 's/^  "step": \([0-9]*\),$/\1/p' "$ckpt/train_state.json")
+    if [ "$done_steps" -ge "$total" ]; then
+      say "$ckpt has reached step $done_steps (of $total): not training on $data again"
+      return
+    fi
+    resume=(--resume)
+  fi
+  say "training on $data to step $total at lr $lr"
+  "$verispace" train-policy --data "$data" --out "$ckpt" "${resume[@]}" --steps "$total" \
+    --lr "$lr" --decay-steps "$decay" --checkpoint-every 1000 --parallel-decoding
+}
+
+train "$work/demos" "$steps" 0.001 1500
+
+# Each round's DAgger data is collected from the current checkpoint, on seeds of its own, and
+# the next run trains on the demonstrations and every round's data so far (a directory of links).
+total="$steps"
+mix="$work/mix-0"
+mkdir -p "$mix"
+for t in carrot eggplant stack spoon; do ln -sf "../demos/$t.hdf5" "$mix/$t.hdf5"; done
+for round in $(seq 1 "$rounds"); do
+  dagger="$work/dagger-$round"
+  if [ ! -f "$dagger/.done" ]; then
+    say "DAgger round $round: $dagger_episodes episodes per task from $ckpt into $dagger"
+    rm -rf "$dagger"
+    seed=$((8000 + 1000 * round))
+    RAYON_NUM_THREADS=1 "$verispace" collect --tasks carrot,eggplant --episodes "$dagger_episodes" \
+      --first-seed "$seed" --dagger-policy "$ckpt" --dagger-share 0.7 --out "$dagger" &
+    first=$!
+    RAYON_NUM_THREADS=1 "$verispace" collect --tasks stack,spoon --episodes "$dagger_episodes" \
+      --first-seed "$seed" --dagger-policy "$ckpt" --dagger-share 0.7 --out "$dagger"
+    wait "$first"
+    touch "$dagger/.done"
+  fi
+  next="$work/mix-$round"
+  mkdir -p "$next"
+  cp -P "$mix"/*.hdf5 "$next"/
+  for t in carrot eggplant stack spoon; do
+    ln -sf "../dagger-$round/$t.hdf5" "$next/$t-dagger-$round.hdf5"
+  done
+  mix="$next"
+  total=$((total + round_steps))
+  train "$mix" "$total" 0.0003 1000
+done
+
+if [ "$bench_episodes" -gt 0 ]; then
+  say "greedy success over $bench_episodes episodes per task"
+  "$verispace" bench sim --json --episodes 1 --policy "$ckpt" --policy-episodes "$bench_episodes" \
+    | tee "$work/bench.json"
+fi
+say "done: $ckpt"

@@ -20,6 +20,7 @@ use anyhow::Context;
 use tokio_util::sync::CancellationToken;
 use verispace_common::net::ZenohSettings;
 use verispace_common::selection::Selection;
+use verispace_coordinator::metrics::STEP_OUTCOMES;
 use verispace_sim::{Task, Variant};
 
 use crate::launch::{self, free_http_addr, http_get, metric, workspace_bin, Router, Spawned};
@@ -83,9 +84,6 @@ pub struct RunResult {
     /// robot publishes before its first episode, answered but not stepped.
     pub outcomes: std::collections::BTreeMap<String, u64>,
 }
-
-/// The outcomes of `verispace_steps_total`, in the order the table shows them.
-const OUTCOMES: [&str; 4] = ["verified", "skipped", "degraded", "fallback"];
 
 /// Both runs.
 #[derive(Clone, Debug, serde::Serialize)]
@@ -278,7 +276,7 @@ pub async fn demo(
         let (_, text) = http_get(options.metrics, "/metrics")
             .await
             .context("the coordinator's /metrics did not answer")?;
-        for outcome in OUTCOMES {
+        for outcome in STEP_OUTCOMES {
             let steps = metric(&text, "verispace_steps_total", &[("outcome", outcome)])
                 .with_context(|| format!("no verispace_steps_total{{outcome={outcome:?}}}"))?;
             result.outcomes.insert(outcome.into(), steps as u64);
@@ -341,13 +339,13 @@ impl DemoReport {
             self.base.p50_step_ms, self.verispace.p50_step_ms
         );
         let outcomes = |r: &RunResult| {
-            OUTCOMES
+            STEP_OUTCOMES
                 .map(|o| r.outcomes.get(o).copied().unwrap_or(0).to_string())
                 .join(" / ")
         };
         out += &format!(
             "| steps {} | {} | {} |\n",
-            OUTCOMES.join(" / "),
+            STEP_OUTCOMES.join(" / "),
             outcomes(&self.base),
             outcomes(&self.verispace)
         );

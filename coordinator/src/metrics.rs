@@ -30,6 +30,10 @@ pub struct Metrics {
     pub observations_served: IntCounter,
 }
 
+/// The `outcome` labels of `verispace_steps_total`: verified (every candidate scored),
+/// skipped (the sampler's samples agreed), degraded (some scored), fallback (none scored).
+pub const STEP_OUTCOMES: [&str; 4] = ["verified", "skipped", "degraded", "fallback"];
+
 impl Metrics {
     /// Registers every metric and exports the labelled ones whose labels are known up front at
     /// zero, so dashboards and alerts see them before the first event.
@@ -38,7 +42,7 @@ impl Metrics {
         for stage in ["sample", "verify", "select", "publish"] {
             m.stage.with_label_values(&[stage]);
         }
-        for outcome in ["verified", "degraded", "fallback", "skipped"] {
+        for outcome in STEP_OUTCOMES {
             m.steps.with_label_values(&[outcome]);
         }
         for outcome in ["used", "dropped"] {

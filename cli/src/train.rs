@@ -13,6 +13,9 @@
 //! `--dagger-temperature`) on a share of the steps, so the examples also cover the states the
 //! policy drives into; with `--dagger-verifier` that action is a trained verifier's pick among
 //! `--dagger-k` samples, so they cover the states that verifier drives into.
+//! With `--augment` the candidates are RoboMonkey's Gaussian augmentation of a few samples,
+//! as the sampler's `augmentation` builds them, so the verifier learns to rank what it will be
+//! given when the fabric serves it so.
 //!
 //! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
 //! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the
@@ -49,6 +52,7 @@ use verispace_common::action::ACTION_DIM;
 use verispace_common::{Action, Limits, Observation};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy};
+use verispace_sampler::augment::AugmentConfig;
 use verispace_sim::{annotate, EnvConfig, Task};
 use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::objective::bradley_terry;
@@ -158,6 +162,15 @@ pub struct TrainOptions {
     /// Sampling temperature of the candidates.
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
+    /// RoboMonkey's Gaussian augmentation of the candidates, built as `eval --augment` and the
+    /// sampler's `augmentation` build them (default bounds and tolerances): this many initial
+    /// samples at `--temperature`, the rest of the `--candidates` drawn from their
+    /// per-dimension Gaussian with the gripper by their majority vote, duplicates dropped.
+    /// A timestep whose initial samples all agree gives no example, since the fabric executes
+    /// such a sample unscored. 0 samples all the candidates from the policy.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub augment: usize,
     /// Action dimensions the labels compare, comma-separated (0-2 translation, 3-5 roll, pitch,
     /// yaw, 6 gripper). The default leaves out roll and pitch, which the simulator's expert
     /// holds level: their q01..q99 range is a token-sized band around 0, so normalising by it
@@ -286,7 +299,8 @@ pub struct TrainReport {
     pub train_pairs: usize,
     pub val_timesteps: usize,
     pub val_pairs: usize,
-    /// Timesteps left out because every pair was a near-tie.
+    /// Timesteps left out because every pair was a near-tie (or, with `--augment`, the
+    /// initial samples all agreed).
     pub tied_timesteps: usize,
     /// Means over the last 50 steps.
     pub train_bt_loss: f32,
@@ -441,8 +455,21 @@ pub fn build_examples(
                     let camera = episode.camera();
                     let input =
                         policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                    let candidates =
-                        policy.sample(&input, options.candidates, options.temperature, rng)?;
+                    let candidates = if options.augment > 0 {
+                        let initial =
+                            policy.sample(&input, options.augment, options.temperature, rng)?;
+                        let augmentation = AugmentConfig {
+                            initial_samples: options.augment,
+                            ..AugmentConfig::default()
+                        };
+                        let proposal = augmentation.augment(&initial, options.candidates, rng);
+                        if proposal.skip_verification {
+                            return Ok(None);
+                        }
+                        proposal.candidates
+                    } else {
+                        policy.sample(&input, options.candidates, options.temperature, rng)?
+                    };
                     let errors: Vec<f32> = candidates
                         .iter()
                         .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
@@ -616,6 +643,12 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "--candidates must be at least 2 to make pairs"
     );
     anyhow::ensure!(options.batch >= 1, "--batch must be at least 1");
+    anyhow::ensure!(
+        options.augment <= options.candidates,
+        "--augment {} must be at most --candidates {} (the initial samples are candidates)",
+        options.augment,
+        options.candidates
+    );
     anyhow::ensure!(
         !options.label_dims.is_empty() && options.label_dims.iter().all(|&d| d < ACTION_DIM),
         "--label-dims must name action dimensions 0..{}, got {:?}",

@@ -32,6 +32,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         stride: 6,
         candidates: 4,
         temperature: 1.0,
+        augment: 0,
         label_dims: vec![0, 1, 2, 5, 6],
         margin: 0.01,
         noise: 0.005,
@@ -147,6 +148,40 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert_eq!(model.config().scene.sub_points, 1);
     assert!(!model.config().gripper_state);
     assert_eq!(model.config().keypoints, 0);
+
+    // With the augmentation, each timestep's candidates are the two initial samples and
+    // draws from their Gaussian, every draw with the samples' majority gripper (a tie keeps
+    // it open); the random policy's own samples would each pick their gripper.
+    options.augment = 2;
+    let policy = verispace_nn::policy::load_checkpoint(&policy_dir, &Device::Cpu).unwrap();
+    let (examples, _) = verispace_cli::train::build_examples(
+        &policy,
+        None,
+        &options,
+        Task::Carrot,
+        0..1,
+        &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0),
+        &verispace_cli::progress::bar(1, false, "episodes"),
+    )
+    .unwrap();
+    assert!(!examples.is_empty());
+    let mut draws = 0;
+    for e in &examples {
+        assert!(e.candidates.len() <= options.candidates);
+        let closed = e.candidates[..2].iter().filter(|a| a.0[6] < 0.5).count();
+        let majority = if closed == 2 { 0.0 } else { 1.0 };
+        for draw in &e.candidates[2..] {
+            assert_eq!(draw.0[6], majority, "{:?}", e.candidates);
+            draws += 1;
+        }
+    }
+    assert!(draws > 0, "the augmentation drew candidates");
+    let report = train(&options).unwrap();
+    assert!(report.train_timesteps > 0, "{report:?}");
+    options.augment = options.candidates + 1;
+    let refused = train(&options).unwrap_err().to_string();
+    assert!(refused.contains("--augment"), "{refused}");
+    options.augment = 0;
 
     // With the policy driving every step, the random policy spoils the rollout, yet every
     // step still gives an example labelled by the expert.

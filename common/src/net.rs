@@ -79,46 +79,53 @@ impl ZenohSettings {
     }
 }
 
-/// Answers every query on `queryable` until `shutdown`, each in its own task: `handle` gets the
-/// payload and returns the reply, sent bincode-encoded (see [`crate::internal`]), or an
-/// [`ErrorReply`](crate::internal::ErrorReply), sent as an error reply. `what` names the
-/// requests in logs.
-pub async fn serve_internal_queries<T, F, Fut>(
-    queryable: zenoh::query::Queryable<zenoh::handlers::FifoChannelHandler<zenoh::query::Query>>,
+/// Declares a queryable on `key` that answers every query in its own task, until the returned
+/// handle is dropped: `handle` gets the payload and returns the reply, sent bincode-encoded
+/// (see [`crate::internal`]), or an [`ErrorReply`](crate::internal::ErrorReply), sent as an
+/// error reply. `what` names the requests in logs. Must be called within a tokio runtime,
+/// which runs the tasks.
+///
+/// Queries are taken in zenoh's callback, which only starts the task: a channel between
+/// zenoh's receiving thread and a serving loop would cost one more thread wake-up on the
+/// critical path of every control step.
+pub async fn answer_internal_queries<T, F, Fut>(
+    session: &zenoh::Session,
+    key: &str,
     what: &'static str,
-    shutdown: tokio_util::sync::CancellationToken,
     handle: F,
-) where
+) -> zenoh::Result<zenoh::query::Queryable<()>>
+where
     T: Serialize + Send + 'static,
-    F: Fn(Vec<u8>) -> Fut,
+    F: Fn(Vec<u8>) -> Fut + Send + Sync + 'static,
     Fut: std::future::Future<Output = Result<T, crate::internal::ErrorReply>> + Send + 'static,
 {
-    loop {
-        let query = tokio::select! {
-            _ = shutdown.cancelled() => return,
-            q = queryable.recv_async() => match q { Ok(q) => q, Err(_) => return },
-        };
-        let bytes = query
-            .payload()
-            .map(|p| p.to_bytes().into_owned())
-            .unwrap_or_default();
-        let work = handle(bytes);
-        tokio::spawn(async move {
-            let sent = match work.await {
-                Ok(reply) => {
-                    query
-                        .reply(query.key_expr().clone(), crate::internal::encode(&reply))
-                        .express(true)
-                        .await
+    let runtime = tokio::runtime::Handle::current();
+    session
+        .declare_queryable(key)
+        .complete(true)
+        .callback(move |query| {
+            let bytes = query
+                .payload()
+                .map(|p| p.to_bytes().into_owned())
+                .unwrap_or_default();
+            let work = handle(bytes);
+            runtime.spawn(async move {
+                let sent = match work.await {
+                    Ok(reply) => {
+                        query
+                            .reply(query.key_expr().clone(), crate::internal::encode(&reply))
+                            .express(true)
+                            .await
+                    }
+                    Err(err) => {
+                        tracing::warn!(kind = %err.kind, message = %err.message, "{what} request failed");
+                        query.reply_err(crate::internal::encode(&err)).await
+                    }
+                };
+                if let Err(e) = sent {
+                    tracing::warn!(error = %e, "could not reply to a {what} request");
                 }
-                Err(err) => {
-                    tracing::warn!(kind = %err.kind, message = %err.message, "{what} request failed");
-                    query.reply_err(crate::internal::encode(&err)).await
-                }
-            };
-            if let Err(e) = sent {
-                tracing::warn!(error = %e, "could not reply to a {what} request");
-            }
-        });
-    }
+            });
+        })
+        .await
 }

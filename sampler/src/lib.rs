@@ -280,34 +280,26 @@ pub async fn run(
             )
             .await?
     };
-    let queryable = session
-        .declare_queryable(keys::sampler(&config.id))
-        .complete(true)
-        .await?;
-    let _token = session
-        .liveliness()
-        .declare_token(keys::sampler_alive(&config.id))
-        .await?;
-    ready.store(true, std::sync::atomic::Ordering::Relaxed);
-    tracing::info!(id = %config.id, policy = policy.name(), "sampler ready");
-
     let patience = Patience {
         arrival_grace: Duration::from_millis(config.arrival_grace_ms),
         fetch_timeout: Duration::from_millis(config.fetch_timeout_ms),
     };
     let config = Arc::new(config);
-    let serving = session.clone();
-    verispace_common::net::serve_internal_queries(
-        queryable,
+    let (serving, serving_policy, serving_config) =
+        (session.clone(), policy.clone(), config.clone());
+    // Declared before the liveliness token, so a coordinator that sees the sampler alive
+    // finds it answering.
+    let _queryable = verispace_common::net::answer_internal_queries(
+        &session,
+        &keys::sampler(&config.id),
         "sample",
-        shutdown.clone(),
         move |bytes| {
             let (policy, cache, session, metrics, config) = (
-                policy.clone(),
+                serving_policy.clone(),
                 cache.clone(),
                 serving.clone(),
                 metrics.clone(),
-                config.clone(),
+                serving_config.clone(),
             );
             async move {
                 answer(
@@ -317,7 +309,14 @@ pub async fn run(
             }
         },
     )
-    .await;
+    .await?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::sampler_alive(&config.id))
+        .await?;
+    ready.store(true, std::sync::atomic::Ordering::Relaxed);
+    tracing::info!(id = %config.id, policy = policy.name(), "sampler ready");
+    shutdown.cancelled().await;
     feed.abort();
     let _ = session.close().await;
     let _ = http.await;

@@ -274,16 +274,14 @@ where
             .await?
     };
     let published = PublishedSets::new();
-    let sets = {
+    // Candidate sets are small and decoding one takes microseconds, so it happens in zenoh's
+    // callback: the share waiting for the set is woken straight from zenoh's receiving thread,
+    // without a channel and a task between them.
+    let _sets = {
         let (sets, m, limits) = (published.clone(), metrics.clone(), config.limits.clone());
-        let subscriber = session.declare_subscriber(keys::ALL_CANDIDATES).await?;
-        let shutdown = shutdown.clone();
-        tokio::spawn(async move {
-            loop {
-                let sample = tokio::select! {
-                    _ = shutdown.cancelled() => return,
-                    s = subscriber.recv_async() => match s { Ok(s) => s, Err(_) => return },
-                };
+        session
+            .declare_subscriber(keys::ALL_CANDIDATES)
+            .callback(move |sample| {
                 match read_candidate_set(&sample.payload().to_bytes(), &limits) {
                     Ok(set) => sets.insert(set),
                     Err(e) => {
@@ -291,20 +289,10 @@ where
                         tracing::warn!(key = %sample.key_expr(), error = %e, "candidate set refused");
                     }
                 }
-            }
-        })
+            })
+            .await?
     };
-    let queryable = session
-        .declare_queryable(keys::score(&config.id))
-        .complete(true)
-        .await?;
-    let _token = session
-        .liveliness()
-        .declare_token(keys::replica_alive(&config.id))
-        .await?;
-    ready.store(true, Ordering::Relaxed);
-    tracing::info!(id = %config.id, "replica ready");
-
+    let id = config.id.clone();
     let ctx = Arc::new(Ctx {
         patience: Patience {
             arrival_grace: Duration::from_millis(config.arrival_grace_ms),
@@ -318,18 +306,27 @@ where
         metrics,
         session: session.clone(),
     });
-    verispace_common::net::serve_internal_queries(
-        queryable,
+    // Declared before the liveliness token, so a coordinator that sees the replica alive finds
+    // it answering.
+    let _queryable = verispace_common::net::answer_internal_queries(
+        &session,
+        &keys::score(&id),
         "score",
-        shutdown.clone(),
         move |bytes| {
             let ctx = ctx.clone();
             async move { ctx.answer(&bytes).await }
         },
     )
-    .await;
+    .await?;
+    let _token = session
+        .liveliness()
+        .declare_token(keys::replica_alive(&id))
+        .await?;
+    ready.store(true, Ordering::Relaxed);
+    tracing::info!(id = %id, "replica ready");
+
+    shutdown.cancelled().await;
     feed.abort();
-    sets.abort();
     let _ = session.close().await;
     let _ = http.await;
     Ok(())

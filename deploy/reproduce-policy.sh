@@ -16,8 +16,9 @@
 #   --dagger-episodes N   DAgger episodes per task per round (default 80)
 #   --bench-episodes N    greedy evaluation episodes per task at the end (default 50; 0 skips it)
 #
-# With the defaults it takes about 80 minutes on two cores, most of it the first training run
-# (about 4 minutes per 1 000 steps); DAgger collections run as two processes of two tasks each.
+# With the defaults it took 1 h 40 min on two cores (with builds beside it for part of the
+# time), most of it the first training run; each further round took 15-16 minutes alone.
+# DAgger collections run as two processes of two tasks each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,7 +38,7 @@ while [ $# -gt 0 ]; do
     --round-steps) round_steps="$2"; shift 2 ;;
     --dagger-episodes) dagger_episodes="$2"; shift 2 ;;
     --bench-episodes) bench_episodes="$2"; shift 2 ;;
-    -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,21p' "$0"; exit 0 ;;
     *) echo "unknown option $1 (see --help)" >&2; exit 2 ;;
   esac
 done

@@ -432,6 +432,10 @@ pub fn build_examples(
 ) -> anyhow::Result<(Vec<Example>, usize)> {
     let env = EnvConfig::default();
     let stats = policy.config().action_stats.clone();
+    let augmentation = (options.augment > 0).then(|| AugmentConfig {
+        initial_samples: options.augment,
+        ..AugmentConfig::default()
+    });
     let mut examples = Vec::new();
     let mut tied = 0;
     for seed in seeds {
@@ -455,13 +459,9 @@ pub fn build_examples(
                     let camera = episode.camera();
                     let input =
                         policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                    let candidates = if options.augment > 0 {
+                    let candidates = if let Some(augmentation) = &augmentation {
                         let initial =
                             policy.sample(&input, options.augment, options.temperature, rng)?;
-                        let augmentation = AugmentConfig {
-                            initial_samples: options.augment,
-                            ..AugmentConfig::default()
-                        };
                         let proposal = augmentation.augment(&initial, options.candidates, rng);
                         if proposal.skip_verification {
                             return Ok(None);

@@ -1,6 +1,7 @@
 //! Sign agreement of the greedy base policy's translation with the scripted expert over the first
 //! 12 steps of 20 seeds per task, stepping with the expert's actions (steps where the expert moves
-//! more than 1 cm on an axis). The README's base-policy table comes from it:
+//! more than 1 cm on an axis). The first table of
+//! `docs/experiments/base-policy.md` comes from it:
 //! `cargo run --release -p verispace-cli --example policy_probe -- CHECKPOINT FIRST_SEED`.
 
 use rand::SeedableRng;

@@ -1,5 +1,5 @@
 //! A bare zenoh get/reply between two peer processes on loopback, timed back to back and after
-//! idle gaps, for the README's account of the fabric's overhead:
+//! idle gaps, for the account of the fabric's overhead in `docs/experiments/fabric-latency.md`:
 //!
 //!     cargo run --release -p verispace-cli --example zenoh_rtt -- 100
 //!

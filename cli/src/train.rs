@@ -34,6 +34,9 @@
 //! measured through the serving path (`encode_prefix` then `score`) on held-out episodes
 //! (other seeds).
 //!
+//! **Repeatable.** `--seed` draws the fresh weights (`verispace_nn::seeded`), the candidates
+//! and the batch order, so the same command on the same data trains the same weights.
+//!
 //! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and
 //! `no-sgar` (no reasoning prompt, no reasoning loss).
@@ -240,7 +243,7 @@ pub struct TrainOptions {
     /// Steps between checkpoints (and validation).
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
-    /// Seed of the candidate sampling and of the batch order.
+    /// Seed of the fresh weights, the candidate sampling and the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Let the reward head read the candidate's action tokens beside the score position (see
@@ -757,16 +760,22 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let cfg = model_config(policy, options);
     let stats = policy.config().action_stats.clone();
     let text = policy.text().clone();
-    let (model, mut weights) = checkpoint::init(cfg, text.clone(), stats.clone(), &device)?;
+    let (model, mut weights) =
+        checkpoint::init(cfg, text.clone(), stats.clone(), options.seed, &device)?;
     // Created before a resume loads the checkpoint, so that it is loaded too.
     let error_head = (options.error_aux > 0.0)
         .then(|| {
             candle_nn::linear(
                 model.config().decoder.hidden_size,
                 options.label_dims.len(),
-                candle_nn::VarBuilder::from_varmap(&weights, candle_core::DType::F32, &device)
-                    .pp(TRAIN_ONLY)
-                    .pp("error"),
+                verispace_nn::seeded::var_builder(
+                    &weights,
+                    options.seed,
+                    candle_core::DType::F32,
+                    &device,
+                )
+                .pp(TRAIN_ONLY)
+                .pp("error"),
             )
         })
         .transpose()?;

@@ -32,7 +32,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Optimizer, VarBuilder, VarMap};
+use candle_nn::{Optimizer, VarMap};
 use nalgebra::{Point3, Quaternion, UnitQuaternion};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
@@ -97,7 +97,7 @@ pub struct TrainPolicyOptions {
     /// Weight of the state-regression loss (0 turns it off).
     #[arg(long, default_value_t = 1.0)]
     pub state_weight: f64,
-    /// Seed of the batch sampling.
+    /// Seed of the fresh weights and of the batch sampling.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Continue from the checkpoint in `--out`.
@@ -531,7 +531,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
     if options.parallel_decoding {
         cfg.parallel_decoding = true;
     }
-    let (model, mut varmap) = policy::init(cfg.clone(), text.clone(), &device)?;
+    let (model, mut varmap) = policy::init(cfg.clone(), text.clone(), options.seed, &device)?;
     if resume_from.is_some() {
         varmap
             .load(options.out.join("model.safetensors"))
@@ -547,7 +547,7 @@ pub fn train_policy(options: &TrainPolicyOptions) -> anyhow::Result<TrainPolicyR
         cfg.keypoints
     );
     let mut aux_vars = VarMap::new();
-    let aux = VarBuilder::from_varmap(&aux_vars, DType::F32, &device);
+    let aux = verispace_nn::seeded::var_builder(&aux_vars, options.seed, DType::F32, &device);
     let state_head = candle_nn::linear(cfg.decoder.hidden_size, STATE_DIM, aux.pp("state"))?;
     let position_head = candle_nn::linear(cfg.vision.hidden_size, 2, aux.pp("position"))?;
     let heads_path = options.out.join(TRAIN_HEADS_FILE);

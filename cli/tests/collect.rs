@@ -75,7 +75,7 @@ fn a_dagger_episode_records_the_expert_on_the_states_the_policy_drives_into() {
     let stats = verispace_cli::train_policy::action_stats(expert_only.actions.iter());
     let cfg = verispace_nn::policy::PolicyConfig::tiny(text.vocab_size(), stats);
     let (policy, _weights) =
-        verispace_nn::policy::init(cfg, text, &candle_core::Device::Cpu).unwrap();
+        verispace_nn::policy::init(cfg, text, 0, &candle_core::Device::Cpu).unwrap();
     // An untrained policy drives every step, so the episode fails, and is kept all the same.
     let dagger = Dagger {
         policy,

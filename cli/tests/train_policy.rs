@@ -1,6 +1,7 @@
 //! `verispace train-policy` on a handful of demonstrations: it writes a checkpoint that loads,
 //! and `--resume` continues from the step it stopped at, and from the training-only heads,
-//! switching to parallel decoding when asked.
+//! switching to parallel decoding when asked; a second run of the same options trains the same
+//! weights.
 
 use verispace_cli::collect::{collect, CollectOptions};
 use verispace_cli::train_policy::{train_policy, TrainPolicyOptions};
@@ -13,6 +14,34 @@ fn training_heads(dir: &std::path::Path) -> std::collections::HashMap<String, ca
         &candle_core::Device::Cpu,
     )
     .unwrap()
+}
+
+/// The weights of the checkpoint in `dir`.
+fn checkpoint_weights(
+    dir: &std::path::Path,
+) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(dir.join("model.safetensors"), &candle_core::Device::Cpu)
+        .unwrap()
+}
+
+/// The largest element-wise difference between two sets of the same named tensors.
+fn largest_difference(
+    a: &std::collections::HashMap<String, candle_core::Tensor>,
+    b: &std::collections::HashMap<String, candle_core::Tensor>,
+) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .map(|(name, t)| {
+            (t - &b[name])
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        })
+        .fold(0.0, f32::max)
 }
 
 #[test]
@@ -78,6 +107,23 @@ fn training_writes_checkpoints_and_resumes() {
     let policy =
         verispace_nn::policy::load_checkpoint(&options.out, &candle_core::Device::Cpu).unwrap();
     assert!(!policy.config().parallel_decoding);
+
+    // The same command again trains the same weights and heads; another seed, others.
+    let rerun = |seed: u64, name: &str| {
+        let out = root.join(name);
+        train_policy(&TrainPolicyOptions {
+            out: out.clone(),
+            seed,
+            ..options.clone()
+        })
+        .unwrap();
+        (checkpoint_weights(&out), training_heads(&out))
+    };
+    let first = (checkpoint_weights(&options.out), heads_before.clone());
+    let (again, other) = (rerun(0, "again"), rerun(1, "other"));
+    assert_eq!(largest_difference(&first.0, &again.0), 0.0);
+    assert_eq!(largest_difference(&first.1, &again.1), 0.0);
+    assert!(largest_difference(&first.0, &other.0) > 0.0);
 
     // Resume to step 6 in parallel decoding: the weights change, the step count goes on
     // from 4.

@@ -9,6 +9,7 @@
 //!   checkpoints.
 //! - [`decoder`]: a Llama-style decoder that takes input embeddings, returns the hidden state
 //!   and logits at every position, keeps a forkable KV cache, and carries LoRA adapters.
+//! - [`seeded`]: fresh weights from a seeded generator, so that training runs repeat.
 //!
 //! Everything that trains uses only operations whose backward pass candle implements (the
 //! "slow" RMS norm, softmax and rotary embedding), so gradients reach every trainable tensor.
@@ -17,6 +18,7 @@ pub mod action_tokenizer;
 pub mod decoder;
 pub mod lora;
 pub mod policy;
+pub mod seeded;
 pub mod text;
 pub mod vision;
 

@@ -123,18 +123,20 @@ pub struct BcOutput {
     pub action_context: Tensor,
 }
 
-/// A freshly initialised policy to train, with its weights: the vision tower starts from
-/// sine-cosine position embeddings (see [`crate::vision::sincos_position_embeddings`]).
+/// A freshly initialised policy to train, with its weights drawn from generators seeded by
+/// `seed` (see [`crate::seeded`]): the vision tower starts from sine-cosine position
+/// embeddings (see [`crate::vision::sincos_position_embeddings`]).
 pub fn init(
     cfg: PolicyConfig,
     text: TextTokenizer,
+    seed: u64,
     device: &Device,
 ) -> std::result::Result<(BasePolicy, candle_nn::VarMap), PolicyModelError> {
     let mut weights = candle_nn::VarMap::new();
     let policy = BasePolicy::new(
         cfg.clone(),
         text,
-        VarBuilder::from_varmap(&weights, DType::F32, device),
+        crate::seeded::var_builder(&weights, seed, DType::F32, device),
     )?;
     let positions = crate::vision::sincos_position_embeddings(
         cfg.vision.grid(),

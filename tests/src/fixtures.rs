@@ -44,7 +44,7 @@ pub fn random_policy_checkpoint(dir: &Path) {
 pub fn random_verifier_checkpoint(dir: &Path) {
     let text = tiny_tokenizer();
     let cfg = ModelConfig::tiny(text.vocab_size());
-    let (model, vm) = checkpoint::init(cfg, text.clone(), sim_action_stats(), &Device::Cpu)
+    let (model, vm) = checkpoint::init(cfg, text.clone(), sim_action_stats(), 0, &Device::Cpu)
         .expect("tiny verifier");
     checkpoint::save(dir, &model, &sim_action_stats(), &text, &vm).expect("save the verifier");
 }

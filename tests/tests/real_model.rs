@@ -22,7 +22,7 @@ fn tiny_checkpoint() -> PathBuf {
     };
     let cfg = ModelConfig::tiny(text.vocab_size());
     let (model, weights) =
-        checkpoint::init(cfg, text.clone(), stats.clone(), &Device::Cpu).unwrap();
+        checkpoint::init(cfg, text.clone(), stats.clone(), 0, &Device::Cpu).unwrap();
     let dir = std::env::temp_dir().join(format!("verispace-real-model-{}", std::process::id()));
     checkpoint::save(&dir, &model, &stats, &text, &weights).unwrap();
     dir

@@ -257,6 +257,65 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     std::fs::remove_dir_all(&root).ok();
 }
 
+#[test]
+fn a_training_run_repeats_with_its_seed() {
+    let root = std::env::temp_dir().join(format!("verispace-train-seed-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let run = |seed: u64, name: &str| {
+        let options = TrainOptions {
+            policy: policy_dir.clone(),
+            out: root.join(name),
+            variant: ModelVariant::NoSgar,
+            tasks: vec![Task::Carrot],
+            episodes: 1,
+            val_episodes: 1,
+            stride: 8,
+            candidates: 3,
+            temperature: 1.0,
+            augment: 0,
+            label_dims: vec![0, 1, 2, 5, 6],
+            margin: 0.01,
+            noise: 0.005,
+            dagger_share: 0.0,
+            dagger_temperature: 0.0,
+            dagger_verifier: None,
+            dagger_k: 8,
+            steps: 2,
+            batch: 2,
+            lr: 1e-3,
+            warmup: 1,
+            weight_decay: 0.0,
+            lambda: 0.0,
+            // The training-only error head is drawn fresh as well.
+            error_aux: 0.5,
+            reasoning_candidates: 2,
+            checkpoint_every: 2,
+            seed,
+            head_reads_action: true,
+            action_point: false,
+            sub_points: 1,
+            gripper_state: false,
+            keypoint_tokens: false,
+            train_vision: false,
+            resume: false,
+            progress: false,
+        };
+        train(&options).unwrap();
+        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    let (first, again, other) = (run(0, "first"), run(0, "again"), run(1, "other"));
+    let mut names: Vec<&String> = first.keys().collect();
+    names.sort();
+    assert_eq!(names.len(), again.len());
+    let total = |b: &std::collections::HashMap<String, candle_core::Tensor>| -> f32 {
+        names.iter().map(|n| weight_difference(&first, b, n)).sum()
+    };
+    assert_eq!(total(&again), 0.0, "the same seed trains the same weights");
+    assert!(total(&other) > 0.0, "another seed trains other weights");
+    std::fs::remove_dir_all(&root).ok();
+}
+
 /// The summed absolute difference of the weight `name` in two checkpoints.
 fn weight_difference(
     a: &std::collections::HashMap<String, candle_core::Tensor>,

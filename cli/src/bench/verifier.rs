@@ -49,7 +49,7 @@ pub fn run(
         mask: [true, true, true, true, true, true, false],
     };
     let cfg = ModelConfig::tiny(text.vocab_size());
-    let (model, _weights) = checkpoint::init(cfg, text, stats, &Device::Cpu)?;
+    let (model, _weights) = checkpoint::init(cfg, text, stats, 0, &Device::Cpu)?;
     let obs = bench_observation(1);
     let candidates = |k: usize| -> Vec<Action> {
         (0..k)

@@ -37,11 +37,14 @@ pub enum CheckpointError {
     Weights { path: PathBuf, message: String },
 }
 
-/// Fresh weights for `cfg`, for training or for tests that need a model of the real layout.
+/// Fresh weights for `cfg`, drawn from generators seeded by `seed` (so a training run
+/// repeats; see `verispace_nn::seeded`), for training or for tests that need a model of the
+/// real layout.
 pub fn init(
     cfg: ModelConfig,
     text: TextTokenizer,
     stats: ActionStats,
+    seed: u64,
     device: &Device,
 ) -> candle_core::Result<(VeriSpace, VarMap)> {
     let vm = VarMap::new();
@@ -49,7 +52,7 @@ pub fn init(
         cfg,
         text,
         stats,
-        VarBuilder::from_varmap(&vm, DType::F32, device),
+        verispace_nn::seeded::var_builder(&vm, seed, DType::F32, device),
     )?;
     Ok((model, vm))
 }
@@ -150,7 +153,7 @@ mod tests {
         cfg.scene.seeds = 8;
         cfg.reasoning = Reasoning::Off;
         cfg.layout = Layout::Paper;
-        let (m, vm) = init(cfg, text.clone(), stats(), &Device::Cpu).unwrap();
+        let (m, vm) = init(cfg, text.clone(), stats(), 0, &Device::Cpu).unwrap();
         (m, vm, text)
     }
 

@@ -127,7 +127,7 @@ mod tests {
         let text = crate::model::text::build_tiny_tokenizer(300).unwrap();
         let cfg = scaled_down(text.vocab_size());
         let (model, vm) =
-            crate::model::checkpoint::init(cfg.clone(), text.clone(), stats(), &Device::Cpu)
+            crate::model::checkpoint::init(cfg.clone(), text.clone(), stats(), 0, &Device::Cpu)
                 .unwrap();
         let dir = std::env::temp_dir().join(format!("verispace-llava-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);

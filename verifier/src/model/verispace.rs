@@ -1165,7 +1165,8 @@ pub(crate) mod tests {
             cfg.reasoning_budget = 3;
             change(&mut cfg);
             let (model, vm) =
-                super::super::checkpoint::init(cfg, text.clone(), stats(), &Device::Cpu).unwrap();
+                super::super::checkpoint::init(cfg, text.clone(), stats(), 0, &Device::Cpu)
+                    .unwrap();
             let dir = std::env::temp_dir()
                 .join(format!("verispace-ablation-{name}-{}", std::process::id()));
             super::super::checkpoint::save(&dir, &model, &stats(), &text, &vm).unwrap();

@@ -1,7 +1,8 @@
 //! `verispace train` on one short demonstration with a random tiny base policy: preference
 //! pairs are built, the verifier starts from the policy's weights, checkpoints load and
 //! score, `--resume` continues, the ablation flag changes the trained model, and the replay
-//! can be driven by the policy or by a trained verifier choosing among its samples.
+//! can be driven by the policy or by a trained verifier choosing among its samples; a second
+//! run with the same seed trains the same weights.
 
 use candle_core::Device;
 use verispace_cli::collect::{demonstrate, Chooser, Dagger};
@@ -17,14 +18,11 @@ fn state_step(dir: &std::path::Path) -> u64 {
     state["step"].as_u64().unwrap()
 }
 
-#[test]
-fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
-    let root = std::env::temp_dir().join(format!("verispace-train-{}", std::process::id()));
-    let policy_dir = root.join("policy");
-    random_policy_checkpoint(&policy_dir);
-    let mut options = TrainOptions {
-        policy: policy_dir.clone(),
-        out: root.join("verispace"),
+/// Options for a few steps on one short demonstration, with every optional input on.
+fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOptions {
+    TrainOptions {
+        policy,
+        out,
         variant: ModelVariant::Verispace,
         tasks: vec![Task::Carrot],
         episodes: 1,
@@ -58,7 +56,15 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         train_vision: false,
         resume: false,
         progress: false,
-    };
+    }
+}
+
+#[test]
+fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
+    let root = std::env::temp_dir().join(format!("verispace-train-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let mut options = tiny_options(policy_dir.clone(), root.join("verispace"));
     let report = train(&options).unwrap();
     assert!(
         report.train_timesteps > 0 && report.val_timesteps > 0,
@@ -262,51 +268,27 @@ fn a_training_run_repeats_with_its_seed() {
     let root = std::env::temp_dir().join(format!("verispace-train-seed-{}", std::process::id()));
     let policy_dir = root.join("policy");
     random_policy_checkpoint(&policy_dir);
+    // The error head (`--error-aux`, on in `tiny_options`) is drawn fresh too.
     let run = |seed: u64, name: &str| {
         let options = TrainOptions {
-            policy: policy_dir.clone(),
-            out: root.join(name),
             variant: ModelVariant::NoSgar,
-            tasks: vec![Task::Carrot],
-            episodes: 1,
-            val_episodes: 1,
             stride: 8,
             candidates: 3,
-            temperature: 1.0,
-            augment: 0,
-            label_dims: vec![0, 1, 2, 5, 6],
-            margin: 0.01,
-            noise: 0.005,
-            dagger_share: 0.0,
-            dagger_temperature: 0.0,
-            dagger_verifier: None,
-            dagger_k: 8,
             steps: 2,
-            batch: 2,
-            lr: 1e-3,
-            warmup: 1,
-            weight_decay: 0.0,
             lambda: 0.0,
-            // The training-only error head is drawn fresh as well.
-            error_aux: 0.5,
-            reasoning_candidates: 2,
             checkpoint_every: 2,
             seed,
-            head_reads_action: true,
             action_point: false,
             sub_points: 1,
             gripper_state: false,
             keypoint_tokens: false,
-            train_vision: false,
-            resume: false,
-            progress: false,
+            ..tiny_options(policy_dir.clone(), root.join(name))
         };
         train(&options).unwrap();
         candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
     };
     let (first, again, other) = (run(0, "first"), run(0, "again"), run(1, "other"));
-    let mut names: Vec<&String> = first.keys().collect();
-    names.sort();
+    let names: Vec<&String> = first.keys().collect();
     assert_eq!(names.len(), again.len());
     let total = |b: &std::collections::HashMap<String, candle_core::Tensor>| -> f32 {
         names.iter().map(|n| weight_difference(&first, b, n)).sum()

@@ -12,6 +12,7 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::{Init, VarBuilder, VarMap};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use rand_distr::StandardNormal;
 
 /// A `VarBuilder` that reads `map`'s variables and adds the missing ones, drawn from
 /// generators seeded by `seed` and each variable's name.
@@ -83,7 +84,7 @@ fn draw(shape: &Shape, init: Init, rng: &mut StdRng) -> Vec<f32> {
     };
     let normal = |rng: &mut StdRng, mean: f64, stdev: f64| -> Vec<f32> {
         (0..n)
-            .map(|_| (mean + stdev * standard_normal(rng)) as f32)
+            .map(|_| (mean + stdev * rng.sample::<f64, _>(StandardNormal)) as f32)
             .collect()
     };
     match init {
@@ -105,14 +106,6 @@ fn draw(shape: &Shape, init: Init, rng: &mut StdRng) -> Vec<f32> {
             }
         }
     }
-}
-
-/// One standard normal draw (Box-Muller).
-fn standard_normal(rng: &mut StdRng) -> f64 {
-    // `1 - u` lies in (0, 1], so its logarithm is finite.
-    let u: f64 = 1.0 - rng.random::<f64>();
-    let v: f64 = rng.random::<f64>();
-    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
 }
 
 #[cfg(test)]

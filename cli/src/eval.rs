@@ -78,7 +78,8 @@ pub struct EvalOptions {
     /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`).
     #[arg(long, default_value = "models")]
     pub models: PathBuf,
-    /// Candidate sampling temperature of the verifier methods.
+    /// Candidate sampling temperature of the verifier methods. Cells at a temperature other
+    /// than 1 carry it in their method name (`+temperature-0.5`).
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
     /// How the verifier methods choose from the scores: `argmax` (the paper's rule) or
@@ -100,7 +101,8 @@ pub struct EvalOptions {
     /// Episodes run at once (each on its own thread).
     #[arg(long, default_value_t = default_workers())]
     pub workers: usize,
-    /// Write the cells as JSON here.
+    /// Write the cells as JSON here, after every measured cell, so that an interrupted run
+    /// keeps what it measured: run it again with this file in `--reuse` to go on from there.
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Write the tables as Markdown here.
@@ -112,9 +114,10 @@ pub struct EvalOptions {
     /// Cells already measured, in JSON files that `--json` wrote, comma-separated: a cell
     /// whose method, task, variant, k and episode count match one of them is taken from it
     /// instead of being run again, and shows in the tables, the JSON and the plot as measured
-    /// there. The files must come from the same checkpoints and `--temperature`, which the
-    /// cells do not record; with the seeds and sampling streams fixed, running such a cell
-    /// again would run the same episodes.
+    /// there. The files must come from the same checkpoints, which the cells do not record
+    /// (their method names carry the temperature, the augmentation and the selection rule);
+    /// with the seeds and sampling streams fixed, running such a cell again would run the
+    /// same episodes.
     #[arg(long, value_delimiter = ',')]
     pub reuse: Vec<PathBuf>,
     /// Show a progress bar on stderr.
@@ -148,11 +151,13 @@ pub struct Cell {
 
 /// A method: the policy alone, or the policy's `k` samples ranked by a verifier and chosen
 /// from by a selection rule.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Method {
     Base,
     Verifier {
         variant: ModelVariant,
+        /// The candidates' sampling temperature.
+        temperature: f32,
         selection: Selection,
         /// Initial samples of the Gaussian augmentation; 0 when the `k` are all sampled.
         augment: usize,
@@ -160,23 +165,27 @@ pub enum Method {
 }
 
 impl Method {
-    /// The name cells and tables carry: the verifier's, with the augmentation and the
-    /// selection rule appended when they are not the default
-    /// (`verispace+augmented-5+gripper-majority`).
+    /// The name cells and tables carry: the verifier's, with the temperature, the augmentation
+    /// and the selection rule appended when they are not the default
+    /// (`verispace+temperature-0.5+augmented-5+gripper-majority`).
     pub fn name(self) -> String {
-        let (variant, selection, augment) = match self {
+        let (variant, temperature, selection, augment) = match self {
             Method::Base => return "base".into(),
             Method::Verifier {
                 variant,
+                temperature,
                 selection,
                 augment,
-            } => (variant, selection, augment),
+            } => (variant, temperature, selection, augment),
         };
         let mut name = match variant {
             ModelVariant::Verispace => "verispace".into(),
             ModelVariant::NoDepth => "robomonkey".into(),
             v => format!("verispace-{}", v.slug()),
         };
+        if temperature != 1.0 {
+            name += &format!("+temperature-{temperature}");
+        }
         if augment > 0 {
             name += &format!("+augmented-{augment}");
         }
@@ -380,6 +389,7 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
     use ModelVariant::*;
     let verifier = |variant| Method::Verifier {
         variant,
+        temperature: options.temperature,
         selection: options.selection,
         augment: options.augment,
     };
@@ -421,6 +431,43 @@ pub struct EvalReport {
     tables: Vec<(Table, String, String, usize)>,
 }
 
+/// One cell to fill: its method, variant, `k` and task.
+type CellKey = (Method, Variant, usize, Task);
+
+/// The cell of `measured` (the `--reuse` files' cells) that stands for `key` at `episodes`
+/// episodes per cell, if any.
+fn find_reused(measured: &[Cell], episodes: usize, key: CellKey) -> Option<&Cell> {
+    let (method, variant, k, task) = key;
+    measured.iter().find(|c| {
+        c.method == method.name()
+            && c.task == task.slug()
+            && c.variant == variant.slug()
+            && c.k == k
+            && c.episodes == episodes
+    })
+}
+
+/// The cells of a run so far: those it has (measured or reused), then those of the cells
+/// still to come that `measured` will supply.
+fn with_pending(cells: &[Cell], rest: &[CellKey], measured: &[Cell], episodes: usize) -> Vec<Cell> {
+    let pending = rest
+        .iter()
+        .filter_map(|&key| find_reused(measured, episodes, key).cloned());
+    cells.iter().cloned().chain(pending).collect()
+}
+
+/// Writes `cells` to `path` as `--json` documents them, through a temporary file beside it, so
+/// that an interruption never leaves half a file where the cells of earlier runs were.
+fn write_cells(path: &Path, cells: &[Cell]) -> anyhow::Result<()> {
+    let mut temporary = path.as_os_str().to_owned();
+    temporary.push(".partial");
+    let temporary = PathBuf::from(temporary);
+    std::fs::write(&temporary, serde_json::to_string_pretty(cells)? + "\n")
+        .with_context(|| format!("writing {}", temporary.display()))?;
+    std::fs::rename(&temporary, path)
+        .with_context(|| format!("renaming {} to {}", temporary.display(), path.display()))
+}
+
 /// The cells of the JSON files in `paths`, as `--json` wrote them.
 fn read_cells(paths: &[PathBuf]) -> anyhow::Result<Vec<Cell>> {
     let mut cells = Vec::new();
@@ -452,13 +499,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     }
     let measured = read_cells(&options.reuse)?;
     let reused = |method: Method, variant: Variant, k: usize, task: Task| {
-        measured.iter().find(|c| {
-            c.method == method.name()
-                && c.task == task.slug()
-                && c.variant == variant.slug()
-                && c.k == k
-                && c.episodes == options.episodes
-        })
+        find_reused(&measured, options.episodes, (method, variant, k, task))
     };
     let to_run = |method: Method, variant: Variant, k: usize| {
         options
@@ -469,13 +510,13 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     };
     let policy = verispace_nn::policy::load_checkpoint(&options.policy, &device)
         .with_context(|| format!("loading the base policy from {}", options.policy.display()))?;
-    let mut verifiers: BTreeMap<Method, VeriSpace> = BTreeMap::new();
+    // Keyed by checkpoint directory: the methods of one variant share its model.
+    let mut verifiers: BTreeMap<PathBuf, VeriSpace> = BTreeMap::new();
     for (method, variant, k) in &distinct {
-        if let (Some(dir), false, true) = (
-            method.checkpoint(&options.models),
-            verifiers.contains_key(method),
-            to_run(*method, *variant, *k) > 0,
-        ) {
+        let Some(dir) = method.checkpoint(&options.models) else {
+            continue;
+        };
+        if !verifiers.contains_key(&dir) && to_run(*method, *variant, *k) > 0 {
             let model = checkpoint::load(&dir, &device).with_context(|| {
                 format!(
                     "the {} verifier: train it with `verispace train --variant <variant> --out {}`",
@@ -483,7 +524,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                     dir.display()
                 )
             })?;
-            verifiers.insert(*method, model);
+            verifiers.insert(dir, model);
         }
     }
     let total: usize = distinct
@@ -491,53 +532,66 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
         .map(|(m, v, k)| to_run(*m, *v, *k) * options.episodes)
         .sum();
     let bar = crate::progress::bar(total, options.progress, "episodes");
+    let entries: Vec<CellKey> = distinct
+        .iter()
+        .flat_map(|&(m, v, k)| options.tasks.iter().map(move |&t| (m, v, k, t)))
+        .collect();
     let mut cells = Vec::new();
-    for (method, variant, k) in &distinct {
-        for task in &options.tasks {
-            if let Some(cell) = reused(*method, *variant, *k, *task) {
-                tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, "cell reused");
-                cells.push(cell.clone());
-                continue;
-            }
-            bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
-            let (selection, augmentation) = method.choice();
-            let results = run_episodes(options.episodes, options.workers, |i| {
-                let seed = EVAL_FIRST_SEED + i as u64;
-                // One stream per episode, so no result depends on the other cells, the other
-                // episodes or the number of workers.
-                let mut rng = StdRng::seed_from_u64(episode_stream(*k, seed));
-                let r = run_episode(
-                    &EnvConfig::default(),
-                    &policy,
-                    verifiers.get(method).map(|verifier| Chooser {
+    for (index, &(method, variant, k, task)) in entries.iter().enumerate() {
+        if let Some(cell) = reused(method, variant, k, task) {
+            tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, "cell reused");
+            cells.push(cell.clone());
+            continue;
+        }
+        bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
+        let (selection, augmentation) = method.choice();
+        let results = run_episodes(options.episodes, options.workers, |i| {
+            let seed = EVAL_FIRST_SEED + i as u64;
+            // One stream per episode, so no result depends on the other cells, the other
+            // episodes or the number of workers.
+            let mut rng = StdRng::seed_from_u64(episode_stream(k, seed));
+            let r = run_episode(
+                &EnvConfig::default(),
+                &policy,
+                method
+                    .checkpoint(&options.models)
+                    .and_then(|dir| verifiers.get(&dir))
+                    .map(|verifier| Chooser {
                         verifier,
                         selection,
                         augmentation: augmentation.as_ref(),
                     }),
-                    *k,
-                    options.temperature,
-                    *task,
-                    *variant,
-                    seed,
-                    &mut rng,
-                );
-                bar.inc(1);
-                r
-            })?;
-            let successes = results.iter().filter(|r| r.success).count();
-            let times: Vec<f64> = results.into_iter().flat_map(|r| r.step_ms).collect();
-            cells.push(Cell {
-                method: method.name(),
-                task: task.slug().into(),
-                variant: variant.slug().into(),
-                k: *k,
-                episodes: options.episodes,
-                successes,
-                success_rate: successes as f64 / options.episodes as f64,
-                ci95: wilson(successes, options.episodes),
-                p50_step_ms: median(times),
-            });
-            tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, successes, "cell");
+                k,
+                options.temperature,
+                task,
+                variant,
+                seed,
+                &mut rng,
+            );
+            bar.inc(1);
+            r
+        })?;
+        let successes = results.iter().filter(|r| r.success).count();
+        let times: Vec<f64> = results.into_iter().flat_map(|r| r.step_ms).collect();
+        cells.push(Cell {
+            method: method.name(),
+            task: task.slug().into(),
+            variant: variant.slug().into(),
+            k,
+            episodes: options.episodes,
+            successes,
+            success_rate: successes as f64 / options.episodes as f64,
+            ci95: wilson(successes, options.episodes),
+            p50_step_ms: median(times),
+        });
+        tracing::info!(method = method.name(), task = %task, variant = variant.slug(), k, successes, "cell");
+        // An evaluation at 50 episodes runs for hours: the file is written after every
+        // measured cell, so that an interrupted run keeps what it measured and, named in
+        // `--reuse`, continues from there. The cells still to be taken from `--reuse` are
+        // written too, since that file may be this one.
+        if let Some(path) = &options.json {
+            let so_far = with_pending(&cells, &entries[index + 1..], &measured, options.episodes);
+            write_cells(path, &so_far)?;
         }
     }
     bar.finish_and_clear();
@@ -547,8 +601,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
         .collect();
     let report = EvalReport { cells, tables };
     if let Some(path) = &options.json {
-        std::fs::write(path, serde_json::to_string_pretty(&report.cells)? + "\n")
-            .with_context(|| format!("writing {}", path.display()))?;
+        write_cells(path, &report.cells)?;
     }
     if let Some(path) = &options.markdown {
         std::fs::write(path, report.markdown(&options.tasks))
@@ -713,6 +766,47 @@ mod tests {
     }
 
     #[test]
+    fn an_unfinished_run_writes_what_it_has_and_the_reused_cells_still_to_come() {
+        let verispace = Method::Verifier {
+            variant: ModelVariant::Verispace,
+            temperature: 1.0,
+            selection: Selection::Argmax,
+            augment: 0,
+        };
+        let cell = |k: usize, episodes: usize, successes: usize| Cell {
+            method: verispace.name(),
+            task: Task::Stack.slug().into(),
+            variant: Variant::Nominal.slug().into(),
+            k,
+            episodes,
+            successes,
+            success_rate: successes as f64 / episodes as f64,
+            ci95: wilson(successes, episodes),
+            p50_step_ms: 1.0,
+        };
+        let key = |k| (verispace, Variant::Nominal, k, Task::Stack);
+        // The file to reuse has k = 1 and k = 2 at 50 episodes, and k = 8 at 10 only.
+        let measured = [cell(1, 50, 10), cell(2, 50, 12), cell(8, 10, 3)];
+        // After measuring k = 4, the plan still has k = 1, 2 (reused), 8 and 16 (to run).
+        let so_far = with_pending(
+            &[cell(4, 50, 14)],
+            &[key(1), key(2), key(8), key(16)],
+            &measured,
+            50,
+        );
+        let ks: Vec<(usize, usize)> = so_far.iter().map(|c| (c.k, c.successes)).collect();
+        assert_eq!(ks, [(4, 14), (1, 10), (2, 12)]);
+
+        let dir = std::env::temp_dir().join(format!("verispace-eval-cells-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("cells.json");
+        write_cells(&path, &so_far).unwrap();
+        assert_eq!(read_cells(&[path.clone()]).unwrap(), so_far);
+        assert!(!dir.join("cells.json.partial").exists());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
     fn each_cell_is_planned_once_per_table_and_methods_have_checkpoints() {
         let options = EvalOptions {
             episodes: 1,
@@ -738,6 +832,7 @@ mod tests {
             .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));
         let no_depth = |selection| Method::Verifier {
             variant: ModelVariant::NoDepth,
+            temperature: 1.0,
             selection,
             augment: 0,
         };
@@ -752,10 +847,21 @@ mod tests {
         );
         let augmented = Method::Verifier {
             variant: ModelVariant::Verispace,
+            temperature: 1.0,
             selection: Selection::GripperMajority,
             augment: 5,
         };
         assert_eq!(augmented.name(), "verispace+augmented-5+gripper-majority");
+        let cooler = Method::Verifier {
+            variant: ModelVariant::Verispace,
+            temperature: 0.5,
+            selection: Selection::GripperMajority,
+            augment: 5,
+        };
+        assert_eq!(
+            cooler.name(),
+            "verispace+temperature-0.5+augmented-5+gripper-majority"
+        );
         let (selection, augmentation) = augmented.choice();
         assert_eq!(selection, Selection::GripperMajority);
         assert_eq!(augmentation.map(|a| a.initial_samples), Some(5));

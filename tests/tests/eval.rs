@@ -1,7 +1,7 @@
 //! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
 //! the documented fields, the Markdown has its tables, the plot is a PNG, and `--reuse` takes
-//! cells from that JSON instead of running them, except those of another selection rule or
-//! with augmented candidates.
+//! cells from that JSON instead of running them, except those of another selection rule, with
+//! augmented candidates or at another temperature.
 
 use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
 use verispace_common::selection::Selection;
@@ -141,6 +141,24 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         ["base", "robomonkey+augmented-3", "verispace+augmented-3"]
     );
     assert!(augmented.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
+    // And so does a sampling temperature other than 1.
+    let cooler = eval(&EvalOptions {
+        tables: vec![Table::Main],
+        temperature: 0.5,
+        reuse: vec![root.join("eval.json")],
+        ..quiet.clone()
+    })
+    .unwrap();
+    let methods: Vec<&str> = cooler.cells.iter().map(|c| c.method.as_str()).collect();
+    assert_eq!(
+        methods,
+        [
+            "base",
+            "robomonkey+temperature-0.5",
+            "verispace+temperature-0.5"
+        ]
+    );
+    assert_eq!(cooler.cells[0], report.cells[0]);
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

@@ -108,57 +108,50 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
             "{err:#}"
         );
     }
-    // Another selection rule names its cells after it, so only the base policy's cell (which
-    // has no rule) is reused and the verifier methods run.
-    let majority = eval(&EvalOptions {
+    // Another selection rule, the Gaussian augmentation of the candidates or a sampling
+    // temperature other than 1 names the verifier methods' cells after it, so only the base
+    // policy's cell (which has none of them) is reused and the verifier methods run.
+    let main_only = EvalOptions {
         tables: vec![Table::Main],
-        selection: Selection::GripperMajority,
         reuse: vec![root.join("eval.json")],
         ..quiet.clone()
-    })
-    .unwrap();
-    let methods: Vec<&str> = majority.cells.iter().map(|c| c.method.as_str()).collect();
-    assert_eq!(
-        methods,
-        [
-            "base",
-            "robomonkey+gripper-majority",
-            "verispace+gripper-majority"
-        ]
-    );
-    assert_eq!(majority.cells[0], report.cells[0]);
-    // So does the Gaussian augmentation of the candidates.
-    let augmented = eval(&EvalOptions {
-        tables: vec![Table::Main],
-        augment: 3,
-        reuse: vec![root.join("eval.json")],
-        ..quiet.clone()
-    })
-    .unwrap();
-    let methods: Vec<&str> = augmented.cells.iter().map(|c| c.method.as_str()).collect();
-    assert_eq!(
-        methods,
-        ["base", "robomonkey+augmented-3", "verispace+augmented-3"]
-    );
-    assert!(augmented.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
-    // And so does a sampling temperature other than 1.
-    let cooler = eval(&EvalOptions {
-        tables: vec![Table::Main],
-        temperature: 0.5,
-        reuse: vec![root.join("eval.json")],
-        ..quiet.clone()
-    })
-    .unwrap();
-    let methods: Vec<&str> = cooler.cells.iter().map(|c| c.method.as_str()).collect();
-    assert_eq!(
-        methods,
-        [
-            "base",
-            "robomonkey+temperature-0.5",
-            "verispace+temperature-0.5"
-        ]
-    );
-    assert_eq!(cooler.cells[0], report.cells[0]);
+    };
+    for (options, suffix) in [
+        (
+            EvalOptions {
+                selection: Selection::GripperMajority,
+                ..main_only.clone()
+            },
+            "gripper-majority",
+        ),
+        (
+            EvalOptions {
+                augment: 3,
+                ..main_only.clone()
+            },
+            "augmented-3",
+        ),
+        (
+            EvalOptions {
+                temperature: 0.5,
+                ..main_only.clone()
+            },
+            "temperature-0.5",
+        ),
+    ] {
+        let run = eval(&options).unwrap();
+        let methods: Vec<String> = run.cells.iter().map(|c| c.method.clone()).collect();
+        assert_eq!(
+            methods,
+            [
+                "base".to_string(),
+                format!("robomonkey+{suffix}"),
+                format!("verispace+{suffix}")
+            ]
+        );
+        assert_eq!(run.cells[0], report.cells[0]);
+        assert!(run.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
+    }
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

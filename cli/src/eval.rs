@@ -545,6 +545,9 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
         }
         bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
         let (selection, augmentation) = method.choice();
+        let verifier = method
+            .checkpoint(&options.models)
+            .and_then(|dir| verifiers.get(&dir));
         let results = run_episodes(options.episodes, options.workers, |i| {
             let seed = EVAL_FIRST_SEED + i as u64;
             // One stream per episode, so no result depends on the other cells, the other
@@ -553,14 +556,11 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             let r = run_episode(
                 &EnvConfig::default(),
                 &policy,
-                method
-                    .checkpoint(&options.models)
-                    .and_then(|dir| verifiers.get(&dir))
-                    .map(|verifier| Chooser {
-                        verifier,
-                        selection,
-                        augmentation: augmentation.as_ref(),
-                    }),
+                verifier.map(|verifier| Chooser {
+                    verifier,
+                    selection,
+                    augmentation: augmentation.as_ref(),
+                }),
                 k,
                 options.temperature,
                 task,

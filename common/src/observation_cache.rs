@@ -245,13 +245,14 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
     }
 
     /// Subscribes to every robot's observations, then offers each valid one from a background
-    /// task until `shutdown`; invalid ones go to `on_reject` with the robot id from the key.
+    /// task until `shutdown`; invalid ones are logged and counted in `rejected` (the
+    /// [`crate::telemetry::rejected_inputs`] counter) by reason.
     /// The subscription is in place when this returns, so a process can announce itself
     /// afterwards without missing the next publication.
     pub async fn start_feed(
         self: Arc<Self>,
         session: &zenoh::Session,
-        on_reject: impl Fn(&str, &InputError) + Send + 'static,
+        rejected: prometheus::IntCounterVec,
         shutdown: CancellationToken,
     ) -> Result<tokio::task::JoinHandle<()>, zenoh::Error> {
         let sub = session.declare_subscriber(keys::ALL_OBSERVATIONS).await?;
@@ -271,7 +272,10 @@ impl<T: Send + Sync + 'static> ObservationCache<T> {
                         tracing::debug!(robot, step = obs.step, "observation received");
                         self.offer(obs)
                     }
-                    Err(e) => on_reject(robot, &e),
+                    Err(e) => {
+                        rejected.with_label_values(&[e.reason()]).inc();
+                        tracing::warn!(robot, error = %e, "observation refused");
+                    }
                 }
             }
         }))

@@ -12,7 +12,9 @@ use axum::http::{header, StatusCode};
 use axum::response::IntoResponse;
 use axum::routing::get;
 use axum::Router;
-use prometheus::{Encoder, Registry, TextEncoder};
+use prometheus::{Encoder, IntCounterVec, Opts, Registry, TextEncoder};
+
+use crate::InputError;
 
 /// Installs the `tracing` subscriber: human-readable lines on stderr, filtered by `RUST_LOG`
 /// (default `info`). Safe to call more than once.
@@ -32,6 +34,27 @@ pub const LATENCY_BUCKETS: &[f64] = &[
     0.00025, 0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1,
     0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0,
 ];
+
+/// Registers `verispace_rejected_inputs_total{reason}`, the count of inputs refused at this
+/// process's boundary. Every process counts its refusals under this one name, so that one alert
+/// covers the fabric, and exports every [`InputError::REASONS`] label at zero from the start.
+pub fn rejected_inputs(registry: &Registry) -> IntCounterVec {
+    let rejected = IntCounterVec::new(
+        Opts::new(
+            "verispace_rejected_inputs_total",
+            "Inputs refused at this process's boundary, by reason.",
+        ),
+        &["reason"],
+    )
+    .expect("a valid metric");
+    registry
+        .register(Box::new(rejected.clone()))
+        .expect("registered once per registry");
+    for reason in InputError::REASONS {
+        rejected.with_label_values(&[reason]);
+    }
+    rejected
+}
 
 /// Whether the process is ready; evaluated on every `/ready` request.
 pub type ReadyProbe = Arc<dyn Fn() -> bool + Send + Sync>;

@@ -49,9 +49,6 @@ impl Metrics {
             m.early_shares.with_label_values(&[outcome]);
         }
         m.fallbacks.with_label_values(&[fallback_policy]);
-        for reason in verispace_common::InputError::REASONS {
-            m.rejected.with_label_values(&[reason]);
-        }
         m
     }
 
@@ -121,10 +118,7 @@ impl Metrics {
                 "verispace_superseded_drops_total",
                 "Observations dropped unanswered because a newer one from the same robot replaced them.",
             ).expect("metric")),
-            rejected: reg(r, IntCounterVec::new(
-                Opts::new("verispace_rejected_inputs_total", "Inputs refused at this process's boundary, by reason."),
-                &["reason"],
-            ).expect("metric")),
+            rejected: verispace_common::telemetry::rejected_inputs(r),
             live_replicas: reg(r, IntGauge::new("verispace_live_replicas", "Verifier replicas currently alive.").expect("metric")),
             live_samplers: reg(r, IntGauge::new("verispace_live_samplers", "Samplers currently alive.").expect("metric")),
             observations_served: reg(r, IntCounter::new(

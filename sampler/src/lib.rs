@@ -181,26 +181,12 @@ impl Metrics {
             &["stage"],
         )
         .expect("metric");
-        let rejected = IntCounterVec::new(
-            Opts::new(
-                "verispace_rejected_inputs_total",
-                "Inputs refused at this process's boundary, by reason.",
-            ),
-            &["reason"],
-        )
-        .expect("metric");
         registry
             .register(Box::new(requests.clone()))
             .expect("register");
         registry
             .register(Box::new(duration.clone()))
             .expect("register");
-        registry
-            .register(Box::new(rejected.clone()))
-            .expect("register");
-        for reason in verispace_common::InputError::REASONS {
-            rejected.with_label_values(&[reason]);
-        }
         let speculative = IntCounter::new(
             "verispace_sampler_speculative_hits_total",
             "Requests answered by a proposal started when the observation arrived.",
@@ -213,7 +199,7 @@ impl Metrics {
             speculative,
             requests,
             duration,
-            rejected,
+            rejected: telemetry::rejected_inputs(registry),
         }
     }
 }
@@ -266,20 +252,10 @@ pub async fn run(
     };
     let cache: Arc<ObservationCache<Prepared>> =
         ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
-    let feed = {
-        let m = metrics.clone();
-        cache
-            .clone()
-            .start_feed(
-                &session,
-                move |robot, e| {
-                    m.rejected.with_label_values(&[e.reason()]).inc();
-                    tracing::warn!(robot, error = %e, "observation refused");
-                },
-                shutdown.clone(),
-            )
-            .await?
-    };
+    let feed = cache
+        .clone()
+        .start_feed(&session, metrics.rejected.clone(), shutdown.clone())
+        .await?;
     let patience = Patience {
         arrival_grace: Duration::from_millis(config.arrival_grace_ms),
         fetch_timeout: Duration::from_millis(config.fetch_timeout_ms),

@@ -190,15 +190,8 @@ impl Metrics {
                 "verispace_verifier_observations_fetched_total",
                 "Observations fetched from the coordinator because their publication was missed.",
             ),
-            rejected: counter_vec(
-                "verispace_rejected_inputs_total",
-                "Inputs refused at this process's boundary, by reason.",
-                "reason",
-            ),
+            rejected: telemetry::rejected_inputs(registry),
         };
-        for reason in InputError::REASONS {
-            m.rejected.with_label_values(&[reason]);
-        }
         for outcome in ["ok", "rejected", "unavailable", "skipped", "model_error"] {
             m.requests.with_label_values(&[outcome]);
         }
@@ -259,20 +252,10 @@ where
     };
     let cache: Arc<ObservationCache<S::Scene>> =
         ObservationCache::new(config.cache_steps, config.limits.clone(), prepare);
-    let feed = {
-        let m = metrics.clone();
-        cache
-            .clone()
-            .start_feed(
-                &session,
-                move |robot, e| {
-                    m.rejected.with_label_values(&[e.reason()]).inc();
-                    tracing::warn!(robot, error = %e, "observation refused");
-                },
-                shutdown.clone(),
-            )
-            .await?
-    };
+    let feed = cache
+        .clone()
+        .start_feed(&session, metrics.rejected.clone(), shutdown.clone())
+        .await?;
     let published = PublishedSets::new();
     // Candidate sets are small and decoding one takes microseconds, so it happens in zenoh's
     // callback: the share waiting for the set is woken straight from zenoh's receiving thread,

@@ -143,6 +143,10 @@ enum BenchCommand {
         /// Base policy episodes per task (0 skips the base policy).
         #[arg(long, default_value_t = 25)]
         policy_episodes: usize,
+        /// The first seed of the base policy's episodes: the evaluation seeds by default;
+        /// 500000 for the validation seeds that choose among checkpoints.
+        #[arg(long, default_value_t = bench::sim::EVAL_FIRST_SEED)]
+        policy_first_seed: u64,
     },
 }
 
@@ -261,6 +265,7 @@ async fn main() -> anyhow::Result<()> {
                     episodes,
                     policy,
                     policy_episodes,
+                    policy_first_seed,
                 },
         } => {
             let env = verispace_sim::EnvConfig::default();
@@ -271,13 +276,14 @@ async fn main() -> anyhow::Result<()> {
                 } else if policy.join("config.json").exists() {
                     let model =
                         verispace_nn::policy::load_checkpoint(&policy, &candle_core::Device::Cpu)?;
-                    report.base_greedy_success = Some(bench::sim::policy_success(
+                    let success = bench::sim::policy_success(
                         &model,
                         policy_episodes,
+                        policy_first_seed,
                         &env,
                         |task, seed, ok| tracing::info!(%task, seed, ok, "base policy episode"),
-                    )?);
-                    report.base_episodes = Some(policy_episodes);
+                    )?;
+                    report.set_base(policy_episodes, policy_first_seed, success);
                 } else {
                     tracing::warn!(
                         policy = %policy.display(),
@@ -310,6 +316,9 @@ async fn main() -> anyhow::Result<()> {
                         "base policy (greedy) {task}: {:.0} % of {policy_episodes}",
                         rate * 100.0
                     );
+                }
+                if let Some(average) = report.base_greedy_average {
+                    println!("base policy (greedy) average: {:.1} %", average * 100.0);
                 }
             }
             Ok(())

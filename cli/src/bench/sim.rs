@@ -4,7 +4,8 @@
 //! single-threaded, so this is "one core"). The expert runs every task over the given seeds
 //! under the nominal variant, the way `verispace collect` runs it. The base policy runs
 //! greedily (temperature 0, one sample per step) in-process on evaluation seeds, which
-//! `verispace collect` never uses.
+//! `verispace collect` never uses, or on validation seeds, for choosing among checkpoints
+//! without looking at the evaluation.
 
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
@@ -17,6 +18,11 @@ use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
 /// First seed of the base policy's evaluation episodes (the robot's default too).
 pub const EVAL_FIRST_SEED: u64 = 1_000_000;
+
+/// First seed of held-out validation episodes: `deploy/reproduce-policy.sh` keeps the
+/// checkpoint that succeeds most often on these, so that the evaluation seeds judge it
+/// unseen. No training command uses seeds this high by default.
+pub const VALIDATION_FIRST_SEED: u64 = 500_000;
 
 /// What `verispace bench sim` measures.
 #[derive(Clone, Debug, Serialize)]
@@ -37,16 +43,34 @@ pub struct SimReport {
     /// Episodes per task behind `base_greedy_success`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub base_episodes: Option<usize>,
+    /// The first seed of those episodes; each task runs the seeds from it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_first_seed: Option<u64>,
     /// The base policy's greedy success rate per task, when a policy checkpoint was given.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub base_greedy_success: Option<BTreeMap<String, f64>>,
+    /// Its mean over the tasks, the figure the base policy's target band is stated in.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub base_greedy_average: Option<f64>,
+}
+
+impl SimReport {
+    /// Adds the base policy's greedy success per task over `episodes` seeds from `first_seed`.
+    pub fn set_base(&mut self, episodes: usize, first_seed: u64, success: BTreeMap<String, f64>) {
+        self.base_greedy_average =
+            Some(success.values().sum::<f64>() / success.len().max(1) as f64);
+        self.base_episodes = Some(episodes);
+        self.base_first_seed = Some(first_seed);
+        self.base_greedy_success = Some(success);
+    }
 }
 
 /// The success rate per task of `policy` acting greedily, over `episodes` seeds per task from
-/// [`EVAL_FIRST_SEED`].
+/// `first_seed` ([`EVAL_FIRST_SEED`] for the evaluation).
 pub fn policy_success(
     policy: &BasePolicy,
     episodes: usize,
+    first_seed: u64,
     config: &EnvConfig,
     mut on_episode: impl FnMut(Task, u64, bool),
 ) -> anyhow::Result<BTreeMap<String, f64>> {
@@ -55,7 +79,7 @@ pub fn policy_success(
     for task in Task::ALL {
         let mut successes = 0;
         for i in 0..episodes as u64 {
-            let seed = EVAL_FIRST_SEED + i;
+            let seed = first_seed + i;
             let success = crate::eval::run_episode(
                 config,
                 policy,
@@ -121,6 +145,8 @@ pub fn run(episodes: usize, config: &EnvConfig) -> SimReport {
         expert_episodes: episodes,
         expert_success,
         base_episodes: None,
+        base_first_seed: None,
         base_greedy_success: None,
+        base_greedy_average: None,
     }
 }

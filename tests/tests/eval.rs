@@ -109,49 +109,30 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         );
     }
     // Another selection rule, the Gaussian augmentation of the candidates or a sampling
-    // temperature other than 1 names the verifier methods' cells after it, so only the base
-    // policy's cell (which has none of them) is reused and the verifier methods run.
-    let main_only = EvalOptions {
+    // temperature other than 1 names the verifier methods' cells after it (each alone is
+    // checked where the names are made), so only the base policy's cell, which has none of
+    // them, is reused and the verifier methods run.
+    let run = eval(&EvalOptions {
         tables: vec![Table::Main],
         reuse: vec![root.join("eval.json")],
+        selection: Selection::GripperMajority,
+        augment: 3,
+        temperature: 0.5,
         ..quiet.clone()
-    };
-    for (options, suffix) in [
-        (
-            EvalOptions {
-                selection: Selection::GripperMajority,
-                ..main_only.clone()
-            },
-            "gripper-majority",
-        ),
-        (
-            EvalOptions {
-                augment: 3,
-                ..main_only.clone()
-            },
-            "augmented-3",
-        ),
-        (
-            EvalOptions {
-                temperature: 0.5,
-                ..main_only.clone()
-            },
-            "temperature-0.5",
-        ),
-    ] {
-        let run = eval(&options).unwrap();
-        let methods: Vec<String> = run.cells.iter().map(|c| c.method.clone()).collect();
-        assert_eq!(
-            methods,
-            [
-                "base".to_string(),
-                format!("robomonkey+{suffix}"),
-                format!("verispace+{suffix}")
-            ]
-        );
-        assert_eq!(run.cells[0], report.cells[0]);
-        assert!(run.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
-    }
+    })
+    .unwrap();
+    let methods: Vec<&str> = run.cells.iter().map(|c| c.method.as_str()).collect();
+    let suffix = "+temperature-0.5+augmented-3+gripper-majority";
+    assert_eq!(
+        methods,
+        [
+            "base".to_string(),
+            format!("robomonkey{suffix}"),
+            format!("verispace{suffix}")
+        ]
+    );
+    assert_eq!(run.cells[0], report.cells[0]);
+    assert!(run.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

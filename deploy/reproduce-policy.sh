@@ -13,8 +13,8 @@
 #   --work DIR            where the data, the checkpoint (DIR/policy) and the logs go
 #                         (default data/policy-repro; an existing DIR/policy is resumed)
 #   --demos N             expert demonstrations per task (default 250)
-#   --steps N             behaviour-cloning steps on the demonstrations at lr 1e-3 (default 12000)
-#   --rounds N            DAgger rounds after it (default 2)
+#   --steps N             behaviour-cloning steps on the demonstrations at lr 1e-3 (default 24000)
+#   --rounds N            DAgger rounds after it (default 0)
 #   --round-steps N       training steps per DAgger round at lr 3e-4 (default 2000)
 #   --dagger-episodes N   DAgger episodes per task per round (default 80)
 #   --select-episodes N   greedy validation episodes per task (seeds from 500 000, which
@@ -23,17 +23,17 @@
 #                         25; 0 skips the validation and the last checkpoint is benchmarked)
 #   --bench-episodes N    greedy evaluation episodes per task at the end (default 50; 0 skips it)
 #
-# With the defaults and without the validation it took 1 h 40 min on two cores (with builds
-# beside it for part of the time), most of it the first training run; each further round
-# took 15-16 minutes alone.
+# With the defaults it takes about 4 h 30 min on two 2.0 GHz cores: 24 minutes for the
+# demonstrations, 9-11 minutes per 1 000 training steps, 6 minutes for the validation and
+# 15 for the closing bench. Each DAgger round adds about 35 minutes.
 # DAgger collections run as two processes of two tasks each.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 work=data/policy-repro
 demos=250
-steps=12000
-rounds=2
+steps=24000
+rounds=0
 round_steps=2000
 dagger_episodes=80
 select_episodes=25

@@ -2,13 +2,16 @@
 //! with the current code, each verifier holds its variant's switches and was trained from the
 //! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
 //! verifiers score the policy's own candidates with finite scores that tell them apart. The
-//! policy decodes its action tokens in parallel and samples distinct, finite candidates.
+//! policy decodes its action tokens in parallel and samples distinct, finite candidates, and
+//! so does the policy that `deploy/reproduce-policy.sh` trained from nothing.
 
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
 use rand::SeedableRng;
+use verispace_common::Action;
 use verispace_nn::policy;
+use verispace_sim::render::Frame;
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::prompt::Reasoning;
@@ -46,26 +49,50 @@ fn tensor(dir: &Path, name: &str) -> Vec<f32> {
     weights[name].flatten_all().unwrap().to_vec1().unwrap()
 }
 
-#[test]
-fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
-    let dev = Device::Cpu;
-    let policy_dir = models().join("policy");
-    let base = policy::load_checkpoint(&policy_dir, &dev).unwrap();
-    let task = Task::Carrot;
-    let episode = Episode::new(task, Variant::Nominal, 7, &EnvConfig::default());
-    let frame = episode.render();
+/// Loads the policy checkpoint in `dir` and samples eight candidates at temperature 1 on the
+/// episode's first frame, checking that they are finite and not all alike.
+fn sample_candidates(dir: &Path, episode: &Episode, frame: &Frame) -> Vec<Action> {
+    let base = policy::load_checkpoint(dir, &Device::Cpu)
+        .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
     let input = base
-        .input(&frame.rgb, frame.width, frame.height, task.instruction())
+        .input(
+            &frame.rgb,
+            frame.width,
+            frame.height,
+            episode.task.instruction(),
+        )
         .unwrap();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    assert!(base.config().parallel_decoding);
+    assert!(base.config().parallel_decoding, "{}", dir.display());
     let candidates = base.sample(&input, 8, 1.0, &mut rng).unwrap();
     assert_eq!(candidates.len(), 8);
     assert!(candidates.iter().all(|a| a.0.iter().all(|v| v.is_finite())));
     assert!(
         candidates.windows(2).any(|w| w[0].0 != w[1].0),
-        "eight samples at temperature 1 are all alike: {candidates:?}"
+        "{}: eight samples at temperature 1 are all alike: {candidates:?}",
+        dir.display()
     );
+    candidates
+}
+
+fn carrot_episode() -> (Episode, Frame) {
+    let episode = Episode::new(Task::Carrot, Variant::Nominal, 7, &EnvConfig::default());
+    let frame = episode.render();
+    (episode, frame)
+}
+
+#[test]
+fn the_policy_trained_from_scratch_loads_and_samples() {
+    let (episode, frame) = carrot_episode();
+    sample_candidates(&models().join("policy-from-scratch"), &episode, &frame);
+}
+
+#[test]
+fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
+    let dev = Device::Cpu;
+    let policy_dir = models().join("policy");
+    let (episode, frame) = carrot_episode();
+    let candidates = sample_candidates(&policy_dir, &episode, &frame);
     let obs = episode.observation("arm", &frame, 0);
     let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
     let policy_patches = tensor(&policy_dir, patch_embedding);

@@ -114,7 +114,9 @@ validate() {
   average=$(average_of "$result.partial")
   if [ -z "$average" ]; then echo "no base_greedy_average in $result.partial" >&2; exit 1; fi
   if [ -f "$work/best/validation.json" ]; then best=$(average_of "$work/best/validation.json"); fi
-  if awk -v a="$average" -v b="$best" 'BEGIN { exit !(a > b) }'; then
+  # The averages are means of per-task rates, so a tie can differ in the last bits
+  # (0.48000000000000004 against 0.48); only a real improvement replaces the best.
+  if awk -v a="$average" -v b="$best" 'BEGIN { exit !(a > b + 1e-9) }'; then
     say "$stage: $average on the validation seeds, the best so far (before: $best); kept in $work/best"
     rm -rf "$work/best.new"
     cp -r "$ckpt" "$work/best.new"

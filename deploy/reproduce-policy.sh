@@ -25,7 +25,7 @@
 #
 # With the defaults it takes about 4 h 30 min on two 2.0 GHz cores: 24 minutes for the
 # demonstrations, 9-11 minutes per 1 000 training steps, 6 minutes for the validation and
-# 15 for the closing bench. Each DAgger round adds about 35 minutes.
+# 15 for the closing bench. Each DAgger round adds 35-40 minutes.
 # DAgger collections run as two processes of two tasks each.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -1,9 +1,10 @@
 //! The checkpoints the repository ships: the base policy and every VeriSpace checkpoint load
-//! with the current code, each verifier holds its variant's switches and was trained from the
-//! shipped policy (its frozen vision tower is the policy's), and on a simulator frame the
-//! verifiers score the policy's own candidates with finite scores that tell them apart. The
-//! policy decodes its action tokens in parallel and samples distinct, finite candidates, and
-//! so does the policy that `deploy/reproduce-policy.sh` trained from nothing.
+//! with the current code, each verifier holds its variant's switches and was trained from its
+//! policy (its frozen vision tower is that policy's), and on a simulator frame the verifiers
+//! score the policy's own candidates with finite scores that tell them apart. Both policies
+//! (the served one and the one `deploy/reproduce-policy.sh` trained from nothing) decode their
+//! action tokens in parallel and sample distinct, finite candidates; the verifiers in
+//! `models/verifiers-from-scratch` were trained on the second one's candidates.
 
 use std::path::{Path, PathBuf};
 
@@ -87,23 +88,31 @@ fn the_policy_trained_from_scratch_loads_and_samples() {
     sample_candidates(&models().join("policy-from-scratch"), &episode, &frame);
 }
 
-#[test]
-fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
+/// Loads each verifier `(name, holds)` from `verifiers/name`, checks its configuration with
+/// `holds`, checks that it was trained from the policy in `policy_dir` (its frozen vision tower
+/// is that policy's) and that it scores the policy's candidates on a simulator frame with finite
+/// scores that tell them apart.
+fn check_verifiers(
+    policy_dir: &Path,
+    verifiers: &Path,
+    expected: &[(&str, fn(&ModelConfig) -> bool)],
+) {
     let dev = Device::Cpu;
-    let policy_dir = models().join("policy");
     let (episode, frame) = carrot_episode();
-    let candidates = sample_candidates(&policy_dir, &episode, &frame);
+    let candidates = sample_candidates(policy_dir, &episode, &frame);
     let obs = episode.observation("arm", &frame, 0);
     let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
-    let policy_patches = tensor(&policy_dir, patch_embedding);
-    for (name, holds) in shipped_verifiers() {
-        let dir = models().join(name);
+    let policy_patches = tensor(policy_dir, patch_embedding);
+    for (name, holds) in expected {
+        let dir = verifiers.join(name);
         let config = checkpoint::read_config(&dir).unwrap();
         assert!(holds(&config.model), "{name}: {:?}", config.model);
         assert_eq!(
             tensor(&dir, patch_embedding),
             policy_patches,
-            "{name} was not trained from the shipped policy"
+            "{} was not trained from {}",
+            dir.display(),
+            policy_dir.display()
         );
         let model = checkpoint::load(&dir, &dev).unwrap();
         let scores = model
@@ -119,4 +128,22 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
             "{name} scores every candidate alike: {scores:?}"
         );
     }
+}
+
+#[test]
+fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
+    check_verifiers(&models().join("policy"), &models(), &shipped_verifiers());
+}
+
+#[test]
+fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
+    let expected = shipped_verifiers()
+        .into_iter()
+        .filter(|(name, _)| ["verispace", "verispace-no-depth"].contains(name))
+        .collect::<Vec<_>>();
+    check_verifiers(
+        &models().join("policy-from-scratch"),
+        &models().join("verifiers-from-scratch"),
+        &expected,
+    );
 }

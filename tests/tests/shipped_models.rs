@@ -23,7 +23,8 @@ fn models() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../models")
 }
 
-/// Each shipped verifier directory and what its configuration must say.
+/// Each verifier directory of a shipped set (`models/` and `models/verifiers-from-scratch/`) and
+/// what its configuration must say.
 fn shipped_verifiers() -> Vec<(&'static str, fn(&ModelConfig) -> bool)> {
     vec![
         ("verispace", |c| {
@@ -137,13 +138,9 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
 
 #[test]
 fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
-    let expected = shipped_verifiers()
-        .into_iter()
-        .filter(|(name, _)| ["verispace", "verispace-no-depth"].contains(name))
-        .collect::<Vec<_>>();
     check_verifiers(
         &models().join("policy-from-scratch"),
         &models().join("verifiers-from-scratch"),
-        &expected,
+        &shipped_verifiers(),
     );
 }

@@ -83,16 +83,10 @@ fn carrot_episode() -> (Episode, Frame) {
     (episode, frame)
 }
 
-#[test]
-fn the_policy_trained_from_scratch_loads_and_samples() {
-    let (episode, frame) = carrot_episode();
-    sample_candidates(&models().join("policy-from-scratch"), &episode, &frame);
-}
-
-/// Loads each verifier `(name, holds)` from `verifiers/name`, checks its configuration with
-/// `holds`, checks that it was trained from the policy in `policy_dir` (its frozen vision tower
-/// is that policy's) and that it scores the policy's candidates on a simulator frame with finite
-/// scores that tell them apart.
+/// Samples the candidates of the policy in `policy_dir` (see [`sample_candidates`]), then loads
+/// each verifier `(name, holds)` from `verifiers/name`, checks its configuration with `holds`,
+/// checks that it was trained from that policy (its frozen vision tower is the policy's) and
+/// that it scores the candidates with finite scores that tell them apart.
 fn check_verifiers(
     policy_dir: &Path,
     verifiers: &Path,

@@ -35,7 +35,8 @@ pub struct PrivilegedState {
     pub held: Option<usize>,
 }
 
-/// A running episode.
+/// A running episode. A clone runs on from the same state (see [`Episode::expert_steps_after`]).
+#[derive(Clone)]
 pub struct Episode {
     pub task: Task,
     pub variant: Variant,
@@ -161,6 +162,27 @@ impl Episode {
     /// Whether the source rests on the target now (SimplerEnv reads this at the last step).
     pub fn success(&self) -> bool {
         self.world.source_on_target()
+    }
+
+    /// What executing `action` now costs: on a copy of the episode, `action` and then the
+    /// scripted expert until the source rests on the target, counting the control steps
+    /// (`action`'s included). `None` if the copy reaches the episode's limit or fails first.
+    /// The expert recovers from most single steps, so the count measures how much a step
+    /// delays the task, or whether it spoils it, rather than how far it lies from the
+    /// expert's own action.
+    pub fn expert_steps_after(&self, action: &Action) -> Option<usize> {
+        let mut copy = self.clone();
+        copy.step(action);
+        let mut steps = 1;
+        while !copy.success() {
+            if copy.done() {
+                return None;
+            }
+            let next = crate::expert::act(copy.world());
+            copy.step(&next);
+            steps += 1;
+        }
+        Some(steps)
     }
 }
 

@@ -213,6 +213,7 @@ enum Owner {
 }
 
 /// One object in the simulation.
+#[derive(Clone)]
 pub struct SimObject {
     pub spec: ObjectSpec,
     pub role: Role,
@@ -220,6 +221,7 @@ pub struct SimObject {
     colliders: Vec<ColliderHandle>,
 }
 
+#[derive(Clone)]
 struct Held {
     object: usize,
     /// The object's pose in the gripper frame, fixed while held.
@@ -254,6 +256,40 @@ pub struct World {
     failure: Option<String>,
     collisions: u64,
     physics_steps: u64,
+}
+
+/// A copy that simulates on from the same state, as the original would: what lets the
+/// training data try several actions from one step. Everything but the physics pipeline is
+/// state; the pipeline holds only scratch buffers, so the copy gets a fresh one.
+impl Clone for World {
+    fn clone(&self) -> World {
+        World {
+            config: self.config.clone(),
+            pipeline: PhysicsPipeline::new(),
+            gravity: self.gravity,
+            params: self.params,
+            islands: self.islands.clone(),
+            broad_phase: self.broad_phase.clone(),
+            narrow_phase: self.narrow_phase.clone(),
+            bodies: self.bodies.clone(),
+            colliders: self.colliders.clone(),
+            impulse_joints: self.impulse_joints.clone(),
+            multibody_joints: self.multibody_joints.clone(),
+            ccd: self.ccd.clone(),
+            owners: self.owners.clone(),
+            objects: self.objects.clone(),
+            pedestals: self.pedestals.clone(),
+            gripper_body: self.gripper_body,
+            fingers: self.fingers,
+            gripper_colliders: self.gripper_colliders,
+            ee: self.ee,
+            opening: self.opening,
+            held: self.held.clone(),
+            failure: self.failure.clone(),
+            collisions: self.collisions,
+            physics_steps: self.physics_steps,
+        }
+    }
 }
 
 impl World {

@@ -256,6 +256,68 @@ fn the_same_seed_gives_the_same_episode() {
 }
 
 #[test]
+fn a_copied_episode_runs_on_as_the_original_and_counts_what_an_action_costs() {
+    let mut ep = Episode::new(Task::Carrot, Variant::Nominal, 3, &EnvConfig::default());
+    for _ in 0..8 {
+        let a = expert::act(ep.world());
+        ep.step(&a);
+    }
+    // The copy simulates on exactly as the original does, mid-approach.
+    let mut copy = ep.clone();
+    for _ in 0..12 {
+        let a = expert::act(ep.world());
+        ep.step(&a);
+        copy.step(&a);
+    }
+    assert_eq!(ep.privileged(), copy.privileged(), "the copy diverged");
+    assert_eq!(ep.step_index(), copy.step_index());
+
+    // The expert's own action costs what the rest of its run takes, and asking leaves the
+    // episode untouched.
+    let before = ep.privileged();
+    let a = expert::act(ep.world());
+    let cost = ep
+        .expert_steps_after(&a)
+        .expect("the expert finishes this episode");
+    assert_eq!(
+        ep.privileged(),
+        before,
+        "counting stepped the episode itself"
+    );
+    let mut rest = 0;
+    while !ep.success() {
+        assert!(!ep.done(), "the expert failed the episode");
+        let a = expert::act(ep.world());
+        ep.step(&a);
+        rest += 1;
+    }
+    assert_eq!(cost, rest);
+}
+
+#[test]
+fn a_step_away_from_the_object_costs_the_expert_steps_and_an_early_close_does_not() {
+    let ep = Episode::new(Task::Carrot, Variant::Nominal, 3, &EnvConfig::default());
+    let a = expert::act(ep.world());
+    let expert_cost = ep.expert_steps_after(&a).expect("the expert finishes");
+    let mut away = a;
+    for d in 0..3 {
+        away.0[d] = -a.0[d];
+    }
+    let away_cost = ep.expert_steps_after(&away).expect("the expert recovers");
+    assert!(
+        away_cost > expert_cost,
+        "a step away cost {away_cost} steps, the expert's own action {expert_cost}"
+    );
+    // The fingers open again within the next step, so closing far from anything costs the
+    // expert nothing: the count measures what a step does to the task, not whether it is
+    // the expert's.
+    let mut close = a;
+    close.0[6] = 0.0;
+    assert!(a.0[6] > 0.5, "the expert starts with the gripper open");
+    assert_eq!(ep.expert_steps_after(&close), Some(expert_cost));
+}
+
+#[test]
 fn layouts_have_one_to_three_distractors_and_no_overlaps() {
     for seed in 0..50 {
         let layout = Layout::sample(Task::Spoon, Variant::Nominal, seed);

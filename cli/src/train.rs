@@ -7,7 +7,11 @@
 //! temperature 1 for the frame; each candidate's label is its normalised RMSE to the expert's
 //! action (each dimension divided by the policy's q01..q99 range, [`normalised_rmse`]), and
 //! every pair of the `C(N, 2)` whose RMSEs differ by at least `margin` becomes a preference,
-//! the lower RMSE winning ([`preference_pairs`]); near-ties are dropped, as in RoboMonkey. The
+//! the lower RMSE winning ([`preference_pairs`]); near-ties are dropped, as in RoboMonkey. With
+//! `--labels outcome` a pair is decided first by what each candidate costs the task: on a copy
+//! of the episode the candidate is executed and the scripted expert finishes the task, and the
+//! candidate after which it succeeds in fewer steps wins (one after which it fails loses to
+//! any that succeeds); candidates of equal cost fall back on the RMSE ([`outcome_pairs`]). The
 //! SGAR annotations of the step and of each candidate come from `verispace_sim::annotate`.
 //! With `--dagger-share` the replay executes the base policy's action (greedy, or sampled at
 //! `--dagger-temperature`) on a share of the steps, so the examples also cover the states the
@@ -130,6 +134,17 @@ impl ModelVariant {
     }
 }
 
+/// What decides a preference pair.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Labels {
+    /// The normalised RMSE to the expert's action (the paper's, after RoboMonkey).
+    #[default]
+    Rmse,
+    /// The expert's steps to success after the candidate, the RMSE breaking ties.
+    Outcome,
+}
+
 /// How to train (the `verispace train` flags).
 #[derive(Clone, Debug, Serialize, Deserialize, clap::Args)]
 pub struct TrainOptions {
@@ -183,6 +198,13 @@ pub struct TrainOptions {
     /// Pairs whose normalised RMSEs differ by less than this are near-ties and dropped.
     #[arg(long, default_value_t = 0.01)]
     pub margin: f32,
+    /// What decides each pair: `rmse` (the paper's label) or `outcome` (the steps the
+    /// scripted expert needs to finish the task after the candidate, on a copy of the
+    /// episode; failing is worse than any success; equal counts are decided by the RMSE).
+    /// The outcome costs a simulated completion per candidate.
+    #[arg(long, value_enum, default_value = "rmse")]
+    #[serde(default)]
+    pub labels: Labels,
     /// Noise on the demonstrations' executed translation, metres (as `verispace collect`).
     #[arg(long, default_value_t = 0.005)]
     pub noise: f32,
@@ -319,6 +341,12 @@ pub struct TrainReport {
     pub val_chosen_error: f32,
     pub val_random_error: f32,
     pub val_oracle_error: f32,
+    /// With `--labels outcome`: the training pairs that the costs decide (the rest are
+    /// equal-cost pairs decided by the RMSE), and the share of held-out timesteps whose
+    /// top-ranked candidate is one of the cheapest, against a random candidate's chance.
+    pub train_cost_pairs: Option<usize>,
+    pub val_chosen_cheapest: Option<f32>,
+    pub val_random_cheapest: Option<f32>,
     pub data_seconds: f64,
     pub train_seconds: f64,
 }
@@ -335,6 +363,9 @@ pub struct Example {
     pub candidates: Vec<Action>,
     /// Each candidate's normalised RMSE to the expert's action (its label).
     pub errors: Vec<f32>,
+    /// With `--labels outcome`, each candidate's cost: the steps the expert needs to finish
+    /// the task after it, `None` where it fails.
+    pub costs: Option<Vec<Option<usize>>>,
     /// `(winner, loser)` indices into `candidates`.
     pub pairs: Vec<(u32, u32)>,
     /// The expert's action at this step, which the labels measure against.
@@ -421,6 +452,33 @@ pub fn preference_pairs(errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
     pairs
 }
 
+/// Every pair of candidates whose `costs` differ, the cheaper winning (a failure, `None`,
+/// loses to any success), and of the rest every pair whose `errors` differ by at least
+/// `margin`, the lower error winning, as `(winner, loser)`.
+pub fn outcome_pairs(costs: &[Option<usize>], errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
+    // A failure costs more than any success.
+    let cost = |i: usize| costs[i].unwrap_or(usize::MAX);
+    let mut pairs = Vec::new();
+    for i in 0..costs.len() {
+        for j in i + 1..costs.len() {
+            let (ci, cj) = (cost(i), cost(j));
+            let i_wins = if ci != cj {
+                ci < cj
+            } else if (errors[i] - errors[j]).abs() >= margin {
+                errors[i] < errors[j]
+            } else {
+                continue;
+            };
+            pairs.push(if i_wins {
+                (i as u32, j as u32)
+            } else {
+                (j as u32, i as u32)
+            });
+        }
+    }
+    pairs
+}
+
 /// The examples of one task's demonstrations from `seeds`; also returns the number of
 /// timesteps left out as all near-ties. An episode the expert fails on its own is not a
 /// demonstration and gives none; one that `dagger` takes part in keeps every step.
@@ -477,7 +535,16 @@ pub fn build_examples(
                         .iter()
                         .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
                         .collect();
-                    let pairs = preference_pairs(&errors, options.margin);
+                    let costs = (options.labels == Labels::Outcome).then(|| {
+                        candidates
+                            .iter()
+                            .map(|c| episode.expert_steps_after(c))
+                            .collect::<Vec<_>>()
+                    });
+                    let pairs = match &costs {
+                        Some(costs) => outcome_pairs(costs, &errors, options.margin),
+                        None => preference_pairs(&errors, options.margin),
+                    };
                     if pairs.is_empty() {
                         return Ok(None);
                     }
@@ -491,6 +558,7 @@ pub fn build_examples(
                         observation: episode.observation("train", frame, 0),
                         candidates,
                         errors,
+                        costs,
                         pairs,
                         expert: *expert,
                         grounding: notes[0].grounding.clone(),
@@ -612,12 +680,17 @@ pub struct Validation {
     pub random_error: f32,
     /// Mean label of the best candidate.
     pub oracle_error: f32,
+    /// With outcome labels, the share of timesteps whose top-scored candidate costs the least
+    /// (ties included), and a uniformly random candidate's chance of that.
+    pub chosen_cheapest: Option<f32>,
+    pub random_cheapest: Option<f32>,
 }
 
 /// Scores `examples` through the serving path (`encode_prefix` then `score`).
 pub fn validate(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<Validation> {
     let (mut right, mut all) = (0.0, 0usize);
     let (mut chosen, mut random, mut oracle) = (0.0f64, 0.0f64, 0.0f64);
+    let (mut chosen_cheapest, mut random_cheapest, mut with_costs) = (0.0f64, 0.0f64, 0usize);
     for e in examples {
         let prefix = model.encode_prefix(&e.observation)?;
         let scores = model.score(&prefix, &e.candidates)?.scores;
@@ -629,13 +702,28 @@ pub fn validate(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<Valid
         chosen += e.errors[top] as f64;
         random += e.errors.iter().map(|&x| x as f64).sum::<f64>() / e.errors.len() as f64;
         oracle += e.errors.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+        if let Some(costs) = &e.costs {
+            let cost = |c: &Option<usize>| c.unwrap_or(usize::MAX);
+            let least = costs
+                .iter()
+                .map(cost)
+                .min()
+                .expect("an example has candidates");
+            let cheapest = costs.iter().filter(|c| cost(c) == least).count();
+            chosen_cheapest += f64::from(u8::from(cost(&costs[top]) == least));
+            random_cheapest += cheapest as f64 / costs.len() as f64;
+            with_costs += 1;
+        }
     }
+    let share = |x: f64| (with_costs > 0).then(|| (x / with_costs as f64) as f32);
     let n = examples.len().max(1) as f64;
     Ok(Validation {
         pair_accuracy: right / all.max(1) as f32,
         chosen_error: (chosen / n) as f32,
         random_error: (random / n) as f32,
         oracle_error: (oracle / n) as f32,
+        chosen_cheapest: share(chosen_cheapest),
+        random_cheapest: share(random_cheapest),
     })
 }
 
@@ -885,6 +973,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                 val_chosen_error = v.chosen_error,
                 val_random_error = v.random_error,
                 val_oracle_error = v.oracle_error,
+                val_chosen_cheapest = ?v.chosen_cheapest,
+                val_random_cheapest = ?v.random_cheapest,
                 "checkpoint"
             );
         }
@@ -912,6 +1002,20 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val_chosen_error: val.chosen_error,
         val_random_error: val.random_error,
         val_oracle_error: val.oracle_error,
+        train_cost_pairs: (options.labels == Labels::Outcome).then(|| {
+            train_set
+                .iter()
+                .filter_map(|e| e.costs.as_ref().map(|c| (c, &e.pairs)))
+                .map(|(costs, pairs)| {
+                    pairs
+                        .iter()
+                        .filter(|&&(w, l)| costs[w as usize] != costs[l as usize])
+                        .count()
+                })
+                .sum()
+        }),
+        val_chosen_cheapest: val.chosen_cheapest,
+        val_random_cheapest: val.random_cheapest,
         data_seconds,
         train_seconds: train_started.elapsed().as_secs_f64(),
     })
@@ -961,6 +1065,18 @@ mod tests {
         }
         assert!(pairs.contains(&(1, 0)) && pairs.contains(&(0, 3)));
         assert!(preference_pairs(&[0.2, 0.2, 0.2], 0.01).is_empty());
+    }
+
+    #[test]
+    fn outcome_pairs_follow_the_costs_and_the_rmse_only_between_equal_costs() {
+        // Candidate 2 fails; 0 and 3 cost the same and their RMSEs are a near-tie.
+        let costs = [Some(10), Some(12), None, Some(10)];
+        let errors = [0.5, 0.1, 0.0, 0.505];
+        let mut pairs = outcome_pairs(&costs, &errors, 0.01);
+        pairs.sort();
+        assert_eq!(pairs, vec![(0, 1), (0, 2), (1, 2), (3, 1), (3, 2)]);
+        let errors = [0.5, 0.1, 0.0, 0.7];
+        assert!(outcome_pairs(&costs, &errors, 0.01).contains(&(0, 3)));
     }
 
     #[test]

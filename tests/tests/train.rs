@@ -6,7 +6,7 @@
 
 use candle_core::Device;
 use verispace_cli::collect::{demonstrate, Chooser, Dagger};
-use verispace_cli::train::{train, ModelVariant, TrainOptions};
+use verispace_cli::train::{build_examples, train, Example, Labels, ModelVariant, TrainOptions};
 use verispace_sim::{EnvConfig, Task};
 use verispace_tests::fixtures::random_policy_checkpoint;
 use verispace_verifier::model::{checkpoint, prompt::Reasoning};
@@ -33,6 +33,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         augment: 0,
         label_dims: vec![0, 1, 2, 5, 6],
         margin: 0.01,
+        labels: Labels::Rmse,
         noise: 0.005,
         dagger_share: 0.0,
         dagger_temperature: 0.0,
@@ -57,6 +58,24 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         resume: false,
         progress: false,
     }
+}
+
+/// The examples of the carrot task's first demonstration.
+fn first_carrot_examples(
+    policy: &verispace_nn::policy::BasePolicy,
+    options: &TrainOptions,
+) -> Vec<Example> {
+    let (examples, _) = build_examples(
+        policy,
+        None,
+        options,
+        Task::Carrot,
+        0..1,
+        &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0),
+        &verispace_cli::progress::bar(1, false, "episodes"),
+    )
+    .unwrap();
+    examples
 }
 
 #[test]
@@ -160,16 +179,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     // it open); the random policy's own samples would each pick their gripper.
     options.augment = 2;
     let policy = verispace_nn::policy::load_checkpoint(&policy_dir, &Device::Cpu).unwrap();
-    let (examples, _) = verispace_cli::train::build_examples(
-        &policy,
-        None,
-        &options,
-        Task::Carrot,
-        0..1,
-        &mut <rand::rngs::StdRng as rand::SeedableRng>::seed_from_u64(0),
-        &verispace_cli::progress::bar(1, false, "episodes"),
-    )
-    .unwrap();
+    let examples = first_carrot_examples(&policy, &options);
     assert!(!examples.is_empty());
     let mut draws = 0;
     for e in &examples {
@@ -188,6 +198,43 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     let refused = train(&options).unwrap_err().to_string();
     assert!(refused.contains("--augment"), "{refused}");
     options.augment = 0;
+
+    // With outcome labels every candidate is costed by the expert's completion after it, and
+    // each pair follows the costs, the RMSE deciding only between equal costs.
+    options.labels = Labels::Outcome;
+    let examples = first_carrot_examples(&policy, &options);
+    assert!(!examples.is_empty());
+    let cost = |c: Option<usize>| c.unwrap_or(usize::MAX);
+    for e in &examples {
+        let costs = e
+            .costs
+            .as_ref()
+            .expect("outcome labels cost every candidate");
+        assert_eq!(costs.len(), e.candidates.len());
+        for &(w, l) in &e.pairs {
+            let (w, l) = (w as usize, l as usize);
+            assert!(cost(costs[w]) <= cost(costs[l]), "{costs:?} {:?}", e.pairs);
+            if costs[w] == costs[l] {
+                assert!(e.errors[w] < e.errors[l], "{:?} {:?}", e.errors, e.pairs);
+            }
+        }
+    }
+    let report = train(&options).unwrap();
+    let cost_pairs = report
+        .train_cost_pairs
+        .expect("reported with outcome labels");
+    assert!(cost_pairs <= report.train_pairs, "{report:?}");
+    let chosen = report
+        .val_chosen_cheapest
+        .expect("reported with outcome labels");
+    let random = report
+        .val_random_cheapest
+        .expect("reported with outcome labels");
+    assert!(
+        (0.0..=1.0).contains(&chosen) && random > 0.0 && random <= 1.0,
+        "{report:?}"
+    );
+    options.labels = Labels::Rmse;
 
     // With the policy driving every step, the random policy spoils the rollout, yet every
     // step still gives an example labelled by the expert.

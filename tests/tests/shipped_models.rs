@@ -4,7 +4,8 @@
 //! score the policy's own candidates with finite scores that tell them apart. Both policies
 //! (the served one and the one `deploy/reproduce-policy.sh` trained from nothing) decode their
 //! action tokens in parallel and sample distinct, finite candidates; the verifiers in
-//! `models/verifiers-from-scratch` were trained on the second one's candidates.
+//! `models/verifiers-from-scratch` and `models/verifiers-outcome` were trained on the second
+//! one's candidates, the latter with outcome labels.
 
 use std::path::{Path, PathBuf};
 
@@ -132,9 +133,20 @@ fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
 
 #[test]
 fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
+    let policy = models().join("policy-from-scratch");
     check_verifiers(
-        &models().join("policy-from-scratch"),
+        &policy,
         &models().join("verifiers-from-scratch"),
         &shipped_verifiers(),
     );
+    // The full and RGB-only verifiers trained on outcome labels, which their training record
+    // names.
+    let outcome = models().join("verifiers-outcome");
+    let pair = &shipped_verifiers()[..2];
+    check_verifiers(&policy, &outcome, pair);
+    for (name, _) in pair {
+        let state = std::fs::read_to_string(outcome.join(name).join("train_state.json")).unwrap();
+        let state: serde_json::Value = serde_json::from_str(&state).unwrap();
+        assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
+    }
 }

@@ -139,12 +139,11 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         &models().join("verifiers-from-scratch"),
         &shipped_verifiers(),
     );
-    // The full and RGB-only verifiers trained on outcome labels, which their training record
-    // names.
+    // The verifiers trained on outcome labels, which their training record names.
     let outcome = models().join("verifiers-outcome");
-    let pair = &shipped_verifiers()[..2];
-    check_verifiers(&policy, &outcome, pair);
-    for (name, _) in pair {
+    let verifiers = shipped_verifiers();
+    check_verifiers(&policy, &outcome, &verifiers);
+    for (name, _) in &verifiers {
         let state = std::fs::read_to_string(outcome.join(name).join("train_state.json")).unwrap();
         let state: serde_json::Value = serde_json::from_str(&state).unwrap();
         assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");

@@ -456,8 +456,7 @@ pub fn preference_pairs(errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
 /// loses to any success), and of the rest every pair whose `errors` differ by at least
 /// `margin`, the lower error winning, as `(winner, loser)`.
 pub fn outcome_pairs(costs: &[Option<usize>], errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
-    // A failure costs more than any success.
-    let cost = |i: usize| costs[i].unwrap_or(usize::MAX);
+    let cost = |i: usize| comparable_cost(costs[i]);
     let mut pairs = Vec::new();
     for i in 0..costs.len() {
         for j in i + 1..costs.len() {
@@ -477,6 +476,11 @@ pub fn outcome_pairs(costs: &[Option<usize>], errors: &[f32], margin: f32) -> Ve
         }
     }
     pairs
+}
+
+/// A candidate's cost as a number to compare: a failure (`None`) costs more than any success.
+fn comparable_cost(cost: Option<usize>) -> usize {
+    cost.unwrap_or(usize::MAX)
 }
 
 /// The examples of one task's demonstrations from `seeds`; also returns the number of
@@ -703,7 +707,7 @@ pub fn validate(model: &VeriSpace, examples: &[Example]) -> anyhow::Result<Valid
         random += e.errors.iter().map(|&x| x as f64).sum::<f64>() / e.errors.len() as f64;
         oracle += e.errors.iter().copied().fold(f32::INFINITY, f32::min) as f64;
         if let Some(costs) = &e.costs {
-            let cost = |c: &Option<usize>| c.unwrap_or(usize::MAX);
+            let cost = |c: &Option<usize>| comparable_cost(*c);
             let least = costs
                 .iter()
                 .map(cost)

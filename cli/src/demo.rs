@@ -44,10 +44,10 @@ pub struct DemoOptions {
     )]
     pub tasks: Vec<Task>,
     /// The base policy checkpoint the sampler serves.
-    #[arg(long, default_value = "models/policy")]
+    #[arg(long, default_value = "models/policy-from-scratch")]
     pub policy: PathBuf,
     /// The VeriSpace checkpoint the replicas serve.
-    #[arg(long, default_value = "models/verispace")]
+    #[arg(long, default_value = "models/verifiers-outcome/verispace")]
     pub verifier: PathBuf,
     /// Verifier replicas to start.
     #[arg(long, default_value_t = 2)]

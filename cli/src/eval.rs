@@ -72,11 +72,14 @@ pub struct EvalOptions {
         default_value = "carrot,eggplant,stack,spoon"
     )]
     pub tasks: Vec<Task>,
-    /// The base policy checkpoint.
-    #[arg(long, default_value = "models/policy")]
+    /// The base policy checkpoint. The default is the served one, which
+    /// `deploy/reproduce-policy.sh` trains from nothing.
+    #[arg(long, default_value = "models/policy-from-scratch")]
     pub policy: PathBuf,
-    /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`).
-    #[arg(long, default_value = "models")]
+    /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`). The
+    /// default is the served set, trained on the default policy's candidates with outcome
+    /// labels; `models` holds the set trained on the first policy (`models/policy`).
+    #[arg(long, default_value = "models/verifiers-outcome")]
     pub models: PathBuf,
     /// Candidate sampling temperature of the verifier methods. Cells at a temperature other
     /// than 1 carry it in their method name (`+temperature-0.5`).

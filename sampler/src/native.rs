@@ -28,7 +28,7 @@ pub struct NativeConfig {
 impl Default for NativeConfig {
     fn default() -> Self {
         NativeConfig {
-            checkpoint: "models/policy".into(),
+            checkpoint: "models/policy-from-scratch".into(),
             seed: 0,
         }
     }

@@ -29,7 +29,7 @@ fn reads_a_config_file_and_environment_overrides() {
         text.contains(r#"id = "from-file""#)
             && text.contains("http://10.1.2.3:8000")
             && text.contains(r#"backend = "native""#)
-            && text.contains(r#"checkpoint = "models/policy""#),
+            && text.contains(r#"checkpoint = "models/policy-from-scratch""#),
         "{text}"
     );
     assert!(text.contains("cache_steps = 9"), "{text}");

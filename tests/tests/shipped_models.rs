@@ -2,17 +2,23 @@
 //! with the current code, each verifier holds its variant's switches and was trained from its
 //! policy (its frozen vision tower is that policy's), and on a simulator frame the verifiers
 //! score the policy's own candidates with finite scores that tell them apart. Both policies
-//! (the served one and the one `deploy/reproduce-policy.sh` trained from nothing) decode their
-//! action tokens in parallel and sample distinct, finite candidates; the verifiers in
-//! `models/verifiers-from-scratch` and `models/verifiers-outcome` were trained on the second
-//! one's candidates, the latter with outcome labels.
+//! (the first one, `models/policy`, and the served one that `deploy/reproduce-policy.sh`
+//! trained from nothing) decode their action tokens in parallel and sample distinct, finite
+//! candidates; the verifiers in `models/verifiers-from-scratch` and `models/verifiers-outcome`
+//! were trained on the second one's candidates, the latter with outcome labels. Every entry
+//! point defaults to one of those stacks.
 
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
+use clap::Parser;
 use rand::SeedableRng;
+use verispace_cli::demo::DemoOptions;
+use verispace_cli::eval::EvalOptions;
+use verispace_common::config::{self, ConfigArgs};
 use verispace_common::Action;
 use verispace_nn::policy;
+use verispace_sampler::native::NativeConfig;
 use verispace_sim::render::Frame;
 use verispace_sim::{EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
@@ -148,4 +154,47 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         let state: serde_json::Value = serde_json::from_str(&state).unwrap();
         assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
     }
+}
+
+/// `verispace eval`, `verispace demo`, the sampler's native backend and the `deploy/` configs
+/// default to one base policy and one verifier set, the verifier trained from that policy, so
+/// that the demo, the evaluation and a deployment from the configs run the same models.
+#[test]
+fn every_entry_point_defaults_to_the_same_shipped_stack() {
+    #[derive(clap::Parser)]
+    struct Eval {
+        #[command(flatten)]
+        options: EvalOptions,
+    }
+    #[derive(clap::Parser)]
+    struct Demo {
+        #[command(flatten)]
+        options: DemoOptions,
+    }
+    let eval = Eval::parse_from(["eval"]).options;
+    let demo = Demo::parse_from(["demo"]).options;
+    let root = models().join("..");
+    let deploy = |file: &str| ConfigArgs {
+        config: Some(root.join("deploy").join(file)),
+        ..ConfigArgs::default()
+    };
+    // A prefix no variable has, so that the environment cannot change what is checked.
+    let unset = "VERISPACE_SHIPPED_STACK_TEST_";
+    let sampler: verispace_sampler::Config = config::load(&deploy("sampler.toml"), unset).unwrap();
+    let verifier: verispace_verifier::Config =
+        config::load(&deploy("verifier.toml"), unset).unwrap();
+
+    assert_eq!(demo.policy, eval.policy);
+    assert_eq!(sampler.policy.native.checkpoint, eval.policy);
+    assert_eq!(NativeConfig::default().checkpoint, eval.policy);
+    assert_eq!(demo.verifier, eval.models.join("verispace"));
+    assert_eq!(verifier.checkpoint.as_ref(), Some(&demo.verifier));
+    let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
+    assert_eq!(
+        tensor(&root.join(&demo.verifier), patch_embedding),
+        tensor(&root.join(&eval.policy), patch_embedding),
+        "the served verifier {} was not trained from the served policy {}",
+        demo.verifier.display(),
+        eval.policy.display()
+    );
 }

@@ -44,9 +44,10 @@ pub struct DemoOptions {
     )]
     pub tasks: Vec<Task>,
     /// The base policy checkpoint the sampler serves.
-    #[arg(long, default_value = "models/policy-from-scratch")]
+    #[arg(long, default_value = verispace_sampler::native::DEFAULT_CHECKPOINT)]
     pub policy: PathBuf,
-    /// The VeriSpace checkpoint the replicas serve.
+    /// The VeriSpace checkpoint the replicas serve (`verispace/` of the served set,
+    /// [`crate::eval::SERVED_VERIFIERS`]).
     #[arg(long, default_value = "models/verifiers-outcome/verispace")]
     pub verifier: PathBuf,
     /// Verifier replicas to start.

@@ -33,6 +33,11 @@ use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::verispace::VeriSpace;
 
 use crate::bench::sim::EVAL_FIRST_SEED;
+
+/// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained with outcome
+/// labels on the candidates of the served policy
+/// ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]).
+pub const SERVED_VERIFIERS: &str = "models/verifiers-outcome";
 use crate::train::ModelVariant;
 
 /// The paper's tables.
@@ -74,12 +79,12 @@ pub struct EvalOptions {
     pub tasks: Vec<Task>,
     /// The base policy checkpoint. The default is the served one, which
     /// `deploy/reproduce-policy.sh` trains from nothing.
-    #[arg(long, default_value = "models/policy-from-scratch")]
+    #[arg(long, default_value = verispace_sampler::native::DEFAULT_CHECKPOINT)]
     pub policy: PathBuf,
     /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`). The
     /// default is the served set, trained on the default policy's candidates with outcome
     /// labels; `models` holds the set trained on the first policy (`models/policy`).
-    #[arg(long, default_value = "models/verifiers-outcome")]
+    #[arg(long, default_value = SERVED_VERIFIERS)]
     pub models: PathBuf,
     /// Candidate sampling temperature of the verifier methods. Cells at a temperature other
     /// than 1 carry it in their method name (`+temperature-0.5`).

@@ -138,7 +138,7 @@ enum BenchCommand {
         #[arg(long, default_value_t = 100)]
         episodes: usize,
         /// The base policy checkpoint to evaluate greedily.
-        #[arg(long, default_value = "models/policy-from-scratch")]
+        #[arg(long, default_value = verispace_sampler::native::DEFAULT_CHECKPOINT)]
         policy: PathBuf,
         /// Base policy episodes per task (0 skips the base policy).
         #[arg(long, default_value_t = 25)]

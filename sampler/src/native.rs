@@ -15,6 +15,10 @@ use verispace_nn::policy::{self, BasePolicy};
 
 use crate::policy::{Policy, PolicyError, Proposal};
 
+/// The served base policy, which `deploy/reproduce-policy.sh` trains from nothing: the
+/// default of this backend and of every `verispace` subcommand that runs a policy.
+pub const DEFAULT_CHECKPOINT: &str = "models/policy-from-scratch";
+
 /// Settings of the native backend.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -28,7 +32,7 @@ pub struct NativeConfig {
 impl Default for NativeConfig {
     fn default() -> Self {
         NativeConfig {
-            checkpoint: "models/policy-from-scratch".into(),
+            checkpoint: DEFAULT_CHECKPOINT.into(),
             seed: 0,
         }
     }

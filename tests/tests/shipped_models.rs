@@ -52,6 +52,10 @@ fn shipped_verifiers() -> Vec<(&'static str, fn(&ModelConfig) -> bool)> {
     ]
 }
 
+/// The frozen vision tower's first weight, which a verifier shares with the policy it was
+/// trained from.
+const PATCH_EMBEDDING: &str = "vision_tower.vision_model.embeddings.patch_embedding.weight";
+
 fn tensor(dir: &Path, name: &str) -> Vec<f32> {
     let weights = candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
         .unwrap_or_else(|e| panic!("{}: {e}", dir.display()));
@@ -103,14 +107,13 @@ fn check_verifiers(
     let (episode, frame) = carrot_episode();
     let candidates = sample_candidates(policy_dir, &episode, &frame);
     let obs = episode.observation("arm", &frame, 0);
-    let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
-    let policy_patches = tensor(policy_dir, patch_embedding);
+    let policy_patches = tensor(policy_dir, PATCH_EMBEDDING);
     for (name, holds) in expected {
         let dir = verifiers.join(name);
         let config = checkpoint::read_config(&dir).unwrap();
         assert!(holds(&config.model), "{name}: {:?}", config.model);
         assert_eq!(
-            tensor(&dir, patch_embedding),
+            tensor(&dir, PATCH_EMBEDDING),
             policy_patches,
             "{} was not trained from {}",
             dir.display(),
@@ -189,10 +192,9 @@ fn every_entry_point_defaults_to_the_same_shipped_stack() {
     assert_eq!(NativeConfig::default().checkpoint, eval.policy);
     assert_eq!(demo.verifier, eval.models.join("verispace"));
     assert_eq!(verifier.checkpoint.as_ref(), Some(&demo.verifier));
-    let patch_embedding = "vision_tower.vision_model.embeddings.patch_embedding.weight";
     assert_eq!(
-        tensor(&root.join(&demo.verifier), patch_embedding),
-        tensor(&root.join(&eval.policy), patch_embedding),
+        tensor(&root.join(&demo.verifier), PATCH_EMBEDDING),
+        tensor(&root.join(&eval.policy), PATCH_EMBEDDING),
         "the served verifier {} was not trained from the served policy {}",
         demo.verifier.display(),
         eval.policy.display()

@@ -3,7 +3,7 @@
 //! scripted expert's action by the distance `verispace train` labels its preference pairs with
 //! (`normalised_rmse` over its default `--label-dims`: translation, yaw and gripper), then
 //! reports the success per task.
-//! `cargo run --release -p verispace-cli --example oracle_selection -- CHECKPOINT K TAU EPISODES`.
+//! `cargo run --release --example oracle_selection -- CHECKPOINT K TAU EPISODES`.
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;

@@ -2,7 +2,7 @@
 //! 12 steps of 20 seeds per task, stepping with the expert's actions (steps where the expert moves
 //! more than 1 cm on an axis). The first table of
 //! `docs/experiments/base-policy.md` comes from it:
-//! `cargo run --release -p verispace-cli --example policy_probe -- CHECKPOINT FIRST_SEED`.
+//! `cargo run --release --example policy_probe -- CHECKPOINT FIRST_SEED`.
 
 use rand::SeedableRng;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};

@@ -6,7 +6,7 @@
 //! gripper came to the source, each task with a summary. `TRACE_STEPS=1` also prints every
 //! step: the gripper's offset from the source (from the target once holding it), the policy's
 //! action and the expert's.
-//! `cargo run --release -p verispace-cli --example policy_trace -- CHECKPOINT FIRST_SEED EPISODES`.
+//! `cargo run --release --example policy_trace -- CHECKPOINT FIRST_SEED EPISODES`.
 
 use nalgebra::Vector3;
 use rand::SeedableRng;

@@ -9,7 +9,7 @@
 //! With `GATE` = `greedy` the verifier ranks only the candidates whose gripper command agrees
 //! with the greedy action's (all of them when none does); with `majority` the choice is the
 //! fabric's `gripper-majority` selection.
-//! `cargo run --release -p verispace-cli --example selection_quality -- POLICY VERIFIER K TAU EPISODES [GATE]`.
+//! `cargo run --release --example selection_quality -- POLICY VERIFIER K TAU EPISODES [GATE]`.
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;

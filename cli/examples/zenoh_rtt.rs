@@ -1,7 +1,7 @@
 //! A bare zenoh get/reply between two peer processes on loopback, timed back to back and after
 //! idle gaps, for the account of the fabric's overhead in `docs/experiments/fabric-latency.md`:
 //!
-//!     cargo run --release -p verispace-cli --example zenoh_rtt -- 100
+//!     cargo run --release --example zenoh_rtt -- 100
 //!
 //! The argument is the payload size in bytes. The process spawns a copy of itself as the echo
 //! queryable on a free port, then prints the median and 90th percentile of 200 round trips

@@ -33,12 +33,12 @@ use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::verispace::VeriSpace;
 
 use crate::bench::sim::EVAL_FIRST_SEED;
+use crate::train::ModelVariant;
 
 /// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained with outcome
 /// labels on the candidates of the served policy
 /// ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]).
 pub const SERVED_VERIFIERS: &str = "models/verifiers-outcome";
-use crate::train::ModelVariant;
 
 /// The paper's tables.
 #[derive(

@@ -60,7 +60,7 @@ use verispace_common::{Action, Limits, Observation};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::{self, BasePolicy};
 use verispace_sampler::augment::AugmentConfig;
-use verispace_sim::{annotate, EnvConfig, Task};
+use verispace_sim::{annotate, EnvConfig, Episode, Task};
 use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::objective::bradley_terry;
 use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
@@ -205,6 +205,15 @@ pub struct TrainOptions {
     #[arg(long, value_enum, default_value = "rmse")]
     #[serde(default)]
     pub labels: Labels,
+    /// With `--labels outcome`: control steps after each candidate that the base policy's
+    /// greedy action drives before the expert takes over and finishes. The expert recovers at
+    /// once from a gripper closed beside the object, so that early close costs it nothing;
+    /// the policy that will act next in closed loop may not, and these steps charge the
+    /// candidate for what the policy does from where it leaves the robot. Each costs a
+    /// render and a policy step per candidate. 0 lets the expert finish from the candidate.
+    #[arg(long, default_value_t = 0)]
+    #[serde(default)]
+    pub policy_lead: usize,
     /// Noise on the demonstrations' executed translation, metres (as `verispace collect`).
     #[arg(long, default_value_t = 0.005)]
     pub noise: f32,
@@ -539,12 +548,25 @@ pub fn build_examples(
                         .iter()
                         .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
                         .collect();
-                    let costs = (options.labels == Labels::Outcome).then(|| {
-                        candidates
+                    let costs = if options.labels == Labels::Outcome {
+                        let mut greedy = |e: &Episode| -> anyhow::Result<Action> {
+                            let frame = e.render();
+                            let input = policy.input(
+                                &frame.rgb,
+                                frame.width,
+                                frame.height,
+                                task.instruction(),
+                            )?;
+                            Ok(policy.sample(&input, 1, 0.0, rng)?[0])
+                        };
+                        let costs = candidates
                             .iter()
-                            .map(|c| episode.expert_steps_after(c))
-                            .collect::<Vec<_>>()
-                    });
+                            .map(|c| episode.steps_after(c, options.policy_lead, &mut greedy))
+                            .collect::<anyhow::Result<Vec<_>>>()?;
+                        Some(costs)
+                    } else {
+                        None
+                    };
                     let pairs = match &costs {
                         Some(costs) => outcome_pairs(costs, &errors, options.margin),
                         None => preference_pairs(&errors, options.margin),
@@ -771,6 +793,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         verispace_common::validate::check_k(k, &Limits::default())
             .map_err(|e| anyhow::anyhow!("--dagger-k: {e}"))?;
     }
+    anyhow::ensure!(
+        options.policy_lead == 0 || options.labels == Labels::Outcome,
+        "--policy-lead {} adds policy steps to the outcome labels' completions: set --labels outcome",
+        options.policy_lead
+    );
     anyhow::ensure!(
         options.error_aux.is_finite() && options.error_aux >= 0.0,
         "--error-aux must be a finite weight of at least 0, got {}",

@@ -1,5 +1,7 @@
 //! One episode: a world, its camera, the step counter, and the observations a robot publishes.
 
+use std::convert::Infallible;
+
 use nalgebra::Isometry3;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
@@ -171,18 +173,40 @@ impl Episode {
     /// delays the task, or whether it spoils it, rather than how far it lies from the
     /// expert's own action.
     pub fn expert_steps_after(&self, action: &Action) -> Option<usize> {
+        let expert = |e: &Episode| Ok::<_, Infallible>(crate::expert::act(e.world()));
+        match self.steps_after(action, 0, expert) {
+            Ok(cost) => cost,
+            Err(never) => match never {},
+        }
+    }
+
+    /// As [`Episode::expert_steps_after`], but `lead` chooses the `lead_steps` actions after
+    /// `action` before the expert takes over (fewer if the task succeeds first). With the
+    /// robot's own policy as `lead`, a step that leaves the policy somewhere it cannot go on
+    /// from (fingers closed beside the object, say) costs what the policy then does there,
+    /// which the expert alone, recovering at once, would hide.
+    pub fn steps_after<E>(
+        &self,
+        action: &Action,
+        lead_steps: usize,
+        mut lead: impl FnMut(&Episode) -> Result<Action, E>,
+    ) -> Result<Option<usize>, E> {
         let mut copy = self.clone();
         copy.step(action);
         let mut steps = 1;
         while !copy.success() {
             if copy.done() {
-                return None;
+                return Ok(None);
             }
-            let next = crate::expert::act(copy.world());
+            let next = if steps <= lead_steps {
+                lead(&copy)?
+            } else {
+                crate::expert::act(copy.world())
+            };
             copy.step(&next);
             steps += 1;
         }
-        Some(steps)
+        Ok(Some(steps))
     }
 }
 

@@ -318,6 +318,32 @@ fn a_step_away_from_the_object_costs_the_expert_steps_and_an_early_close_does_no
 }
 
 #[test]
+fn a_lead_drives_the_steps_after_the_candidate_before_the_expert_finishes() {
+    let ep = Episode::new(Task::Carrot, Variant::Nominal, 3, &EnvConfig::default());
+    let a = expert::act(ep.world());
+    let expert_cost = ep.expert_steps_after(&a).expect("the expert finishes");
+    let as_expert = ep.steps_after(&a, 5, |e| Ok::<_, ()>(expert::act(e.world())));
+    assert_eq!(
+        as_expert,
+        Ok(Some(expert_cost)),
+        "the expert as its own lead"
+    );
+    // A lead that holds the arm still delays the expert by exactly its steps.
+    let mut led = 0;
+    let waited = ep.steps_after(&a, 5, |e| {
+        led += 1;
+        Ok::<_, ()>(Action::hold(e.world().gripper_opening()))
+    });
+    assert_eq!(led, 5);
+    assert_eq!(waited, Ok(Some(expert_cost + 5)));
+    // The lead's error ends the count.
+    assert_eq!(
+        ep.steps_after(&a, 5, |_| Err("no action")),
+        Err("no action")
+    );
+}
+
+#[test]
 fn layouts_have_one_to_three_distractors_and_no_overlaps() {
     for seed in 0..50 {
         let layout = Layout::sample(Task::Spoon, Variant::Nominal, seed);

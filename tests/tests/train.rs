@@ -34,6 +34,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         label_dims: vec![0, 1, 2, 5, 6],
         margin: 0.01,
         labels: Labels::Rmse,
+        policy_lead: 0,
         noise: 0.005,
         dagger_share: 0.0,
         dagger_temperature: 0.0,
@@ -234,7 +235,38 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         (0.0..=1.0).contains(&chosen) && random > 0.0 && random <= 1.0,
         "{report:?}"
     );
+
+    // With the base policy leading the first steps after each candidate, the same candidates
+    // (greedy steps draw nothing from the generator) cost what the policy's steps add, and
+    // the pairs still follow the costs.
+    options.policy_lead = 3;
+    let led = first_carrot_examples(&policy, &options);
+    assert!(!led.is_empty());
+    let mut changed = 0;
+    for e in &led {
+        let step = e.observation.step;
+        let Some(plain) = examples.iter().find(|p| p.observation.step == step) else {
+            continue;
+        };
+        assert_eq!(e.candidates, plain.candidates, "step {step}");
+        let costs = e
+            .costs
+            .as_ref()
+            .expect("outcome labels cost every candidate");
+        for &(w, l) in &e.pairs {
+            assert!(cost(costs[w as usize]) <= cost(costs[l as usize]));
+        }
+        changed += costs
+            .iter()
+            .zip(plain.costs.as_ref().unwrap())
+            .filter(|(a, b)| a != b)
+            .count();
+    }
+    assert!(changed > 0, "the policy's lead changed no candidate's cost");
     options.labels = Labels::Rmse;
+    let refused = train(&options).unwrap_err().to_string();
+    assert!(refused.contains("--policy-lead"), "{refused}");
+    options.policy_lead = 0;
 
     // With the policy driving every step, the random policy spoils the rollout, yet every
     // step still gives an example labelled by the expert.

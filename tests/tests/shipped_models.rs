@@ -4,8 +4,9 @@
 //! score the policy's own candidates with finite scores that tell them apart. Both policies
 //! (the first one, `models/policy`, and the served one that `deploy/reproduce-policy.sh`
 //! trained from nothing) decode their action tokens in parallel and sample distinct, finite
-//! candidates; the verifiers in `models/verifiers-from-scratch` and `models/verifiers-outcome`
-//! were trained on the second one's candidates, the latter with outcome labels. Every entry
+//! candidates; the verifiers in `models/verifiers-from-scratch`, `models/verifiers-outcome` and
+//! `models/verifiers-policy-lead` were trained on the second one's candidates, the latter two
+//! with outcome labels (the last with the policy's own continuation in them). Every entry
 //! point defaults to one of those stacks.
 
 use std::path::{Path, PathBuf};
@@ -156,6 +157,16 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         let state = std::fs::read_to_string(outcome.join(name).join("train_state.json")).unwrap();
         let state: serde_json::Value = serde_json::from_str(&state).unwrap();
         assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
+    }
+    // VeriSpace and its RGB-only baseline trained on outcome labels with four steps of the
+    // policy's own continuation (`--policy-lead 4`).
+    let lead = models().join("verifiers-policy-lead");
+    check_verifiers(&policy, &lead, &verifiers[..2]);
+    for (name, _) in &verifiers[..2] {
+        let state = std::fs::read_to_string(lead.join(name).join("train_state.json")).unwrap();
+        let state: serde_json::Value = serde_json::from_str(&state).unwrap();
+        assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
+        assert_eq!(state["options"]["policy_lead"], 4, "{name}: {state}");
     }
 }
 

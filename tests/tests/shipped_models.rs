@@ -158,11 +158,22 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         let state: serde_json::Value = serde_json::from_str(&state).unwrap();
         assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
     }
-    // VeriSpace and its RGB-only baseline trained on outcome labels with four steps of the
-    // policy's own continuation (`--policy-lead 4`).
+    // The verifiers trained on outcome labels with four steps of the policy's own
+    // continuation (`--policy-lead 4`), which do not include the no-D3SE and FPS ablations.
     let lead = models().join("verifiers-policy-lead");
-    check_verifiers(&policy, &lead, &verifiers[..2]);
-    for (name, _) in &verifiers[..2] {
+    let trained = [
+        "verispace",
+        "verispace-no-depth",
+        "verispace-voxel",
+        "verispace-no-sgar",
+    ];
+    let led: Vec<_> = verifiers
+        .iter()
+        .filter(|(name, _)| trained.contains(name))
+        .cloned()
+        .collect();
+    check_verifiers(&policy, &lead, &led);
+    for (name, _) in &led {
         let state = std::fs::read_to_string(lead.join(name).join("train_state.json")).unwrap();
         let state: serde_json::Value = serde_json::from_str(&state).unwrap();
         assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");

@@ -136,6 +136,15 @@ fn check_verifiers(
     }
 }
 
+/// The `verispace train` options a checkpoint's training record holds.
+fn training_options(dir: &Path) -> serde_json::Value {
+    let path = dir.join("train_state.json");
+    let state =
+        std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut state: serde_json::Value = serde_json::from_str(&state).unwrap();
+    state["options"].take()
+}
+
 #[test]
 fn the_shipped_policy_and_verifiers_load_and_score_the_policys_candidates() {
     check_verifiers(&models().join("policy"), &models(), &shipped_verifiers());
@@ -154,9 +163,8 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
     let verifiers = shipped_verifiers();
     check_verifiers(&policy, &outcome, &verifiers);
     for (name, _) in &verifiers {
-        let state = std::fs::read_to_string(outcome.join(name).join("train_state.json")).unwrap();
-        let state: serde_json::Value = serde_json::from_str(&state).unwrap();
-        assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
+        let options = training_options(&outcome.join(name));
+        assert_eq!(options["labels"], "outcome", "{name}: {options}");
     }
     // The verifiers trained on outcome labels with four steps of the policy's own
     // continuation (`--policy-lead 4`), which do not include the no-D3SE and FPS ablations.
@@ -174,10 +182,9 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         .collect();
     check_verifiers(&policy, &lead, &led);
     for (name, _) in &led {
-        let state = std::fs::read_to_string(lead.join(name).join("train_state.json")).unwrap();
-        let state: serde_json::Value = serde_json::from_str(&state).unwrap();
-        assert_eq!(state["options"]["labels"], "outcome", "{name}: {state}");
-        assert_eq!(state["options"]["policy_lead"], 4, "{name}: {state}");
+        let options = training_options(&lead.join(name));
+        assert_eq!(options["labels"], "outcome", "{name}: {options}");
+        assert_eq!(options["policy_lead"], 4, "{name}: {options}");
     }
 }
 

@@ -167,21 +167,10 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
         assert_eq!(options["labels"], "outcome", "{name}: {options}");
     }
     // The verifiers trained on outcome labels with four steps of the policy's own
-    // continuation (`--policy-lead 4`), which do not include the no-D3SE and FPS ablations.
+    // continuation (`--policy-lead 4`).
     let lead = models().join("verifiers-policy-lead");
-    let trained = [
-        "verispace",
-        "verispace-no-depth",
-        "verispace-voxel",
-        "verispace-no-sgar",
-    ];
-    let led: Vec<_> = verifiers
-        .iter()
-        .filter(|(name, _)| trained.contains(name))
-        .cloned()
-        .collect();
-    check_verifiers(&policy, &lead, &led);
-    for (name, _) in &led {
+    check_verifiers(&policy, &lead, &verifiers);
+    for (name, _) in &verifiers {
         let options = training_options(&lead.join(name));
         assert_eq!(options["labels"], "outcome", "{name}: {options}");
         assert_eq!(options["policy_lead"], 4, "{name}: {options}");

@@ -7,7 +7,7 @@
 //! with the coordinator asking for one greedy candidate (`k = 1`, temperature 0: the base
 //! policy alone, through the same fabric), then with `k` candidates at temperature 1 ranked by
 //! the verifier. By default the VeriSpace run uses the configuration that measured best in
-//! `verispace eval`: the sampler's Gaussian augmentation of five samples and the gripper vote.
+//! `verispace eval` with the served verifier: raw policy samples ranked by the argmax.
 //! It prints each task's success for both, the robot-side step latency and how the
 //! coordinator answered the steps, and stops every process with SIGTERM when it finishes or
 //! on Ctrl-C.
@@ -48,7 +48,7 @@ pub struct DemoOptions {
     pub policy: PathBuf,
     /// The VeriSpace checkpoint the replicas serve (`verispace/` of the served set,
     /// [`crate::eval::SERVED_VERIFIERS`]).
-    #[arg(long, default_value = "models/verifiers-outcome/verispace")]
+    #[arg(long, default_value = "models/verifiers-policy-lead/verispace")]
     pub verifier: PathBuf,
     /// Verifier replicas to start.
     #[arg(long, default_value_t = 2)]
@@ -61,11 +61,11 @@ pub struct DemoOptions {
     /// majority, and the first sample executed unscored when they all agree. 0 samples all `k`
     /// from the policy. The base run is the same either way: its greedy samples agree, so the
     /// sampler answers with the policy's one action.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 0)]
     pub augment: usize,
     /// How the coordinator picks from the scores in the VeriSpace run: `gripper-majority` (the
     /// highest score among the candidates with the most common gripper command) or `argmax`.
-    #[arg(long, default_value = "gripper-majority")]
+    #[arg(long, default_value = "argmax")]
     pub selection: Selection,
     /// Where the coordinator serves `/metrics`, `/health` and `/ready`.
     #[arg(long, default_value = "127.0.0.1:9100")]

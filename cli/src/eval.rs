@@ -35,10 +35,10 @@ use verispace_verifier::model::verispace::VeriSpace;
 use crate::bench::sim::EVAL_FIRST_SEED;
 use crate::train::ModelVariant;
 
-/// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained with outcome
-/// labels on the candidates of the served policy
-/// ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]).
-pub const SERVED_VERIFIERS: &str = "models/verifiers-outcome";
+/// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained on the
+/// candidates of the served policy ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]) with
+/// outcome labels that include four of that policy's own steps (`train --policy-lead 4`).
+pub const SERVED_VERIFIERS: &str = "models/verifiers-policy-lead";
 
 /// The paper's tables.
 #[derive(
@@ -83,7 +83,8 @@ pub struct EvalOptions {
     pub policy: PathBuf,
     /// The directory of the verifier checkpoints (`verispace`, `verispace-<variant>`). The
     /// default is the served set, trained on the default policy's candidates with outcome
-    /// labels; `models` holds the set trained on the first policy (`models/policy`).
+    /// labels that include its own next steps; `models` holds the set trained on the first
+    /// policy (`models/policy`).
     #[arg(long, default_value = SERVED_VERIFIERS)]
     pub models: PathBuf,
     /// Candidate sampling temperature of the verifier methods. Cells at a temperature other

@@ -6,8 +6,8 @@
 //! trained from nothing) decode their action tokens in parallel and sample distinct, finite
 //! candidates; the verifiers in `models/verifiers-from-scratch`, `models/verifiers-outcome` and
 //! `models/verifiers-policy-lead` were trained on the second one's candidates, the latter two
-//! with outcome labels (the last with the policy's own continuation in them). Every entry
-//! point defaults to one of those stacks.
+//! with outcome labels (the last, the served set, with the policy's own continuation in them).
+//! Every entry point defaults to that stack.
 
 use std::path::{Path, PathBuf};
 
@@ -179,7 +179,9 @@ fn the_verifiers_trained_on_the_policy_from_scratch_score_its_candidates() {
 
 /// `verispace eval`, `verispace demo`, the sampler's native backend and the `deploy/` configs
 /// default to one base policy and one verifier set, the verifier trained from that policy, so
-/// that the demo, the evaluation and a deployment from the configs run the same models.
+/// that the demo, the evaluation and a deployment from the configs run the same models. The
+/// served verifier is the one the README's evaluation measured best, trained with the
+/// policy's own continuation in its labels.
 #[test]
 fn every_entry_point_defaults_to_the_same_shipped_stack() {
     #[derive(clap::Parser)]
@@ -210,6 +212,9 @@ fn every_entry_point_defaults_to_the_same_shipped_stack() {
     assert_eq!(NativeConfig::default().checkpoint, eval.policy);
     assert_eq!(demo.verifier, eval.models.join("verispace"));
     assert_eq!(verifier.checkpoint.as_ref(), Some(&demo.verifier));
+    let served = training_options(&root.join(&demo.verifier));
+    assert_eq!(served["labels"], "outcome", "{served}");
+    assert_eq!(served["policy_lead"], 4, "{served}");
     assert_eq!(
         tensor(&root.join(&demo.verifier), PATCH_EMBEDDING),
         tensor(&root.join(&eval.policy), PATCH_EMBEDDING),

@@ -54,6 +54,10 @@ pub enum Table {
     Ablations,
     /// Base against VeriSpace (k = 8) on the out-of-distribution variants.
     Ood,
+    /// The out-of-distribution variants with RGB alone (the RoboMonkey-style verifier, k = 8)
+    /// beside base and VeriSpace: whether the 3D input helps where the scene departs from
+    /// the training data. Not among the default tables, which follow the paper's.
+    OodNoDepth,
 }
 
 /// How to evaluate (the `verispace eval` flags).
@@ -426,6 +430,13 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
                     out.push((*table, verifier(Verispace), variant, 8));
                 }
             }
+            Table::OodNoDepth => {
+                for variant in Variant::ALL {
+                    out.push((*table, Method::Base, variant, 1));
+                    out.push((*table, verifier(NoDepth), variant, 8));
+                    out.push((*table, verifier(Verispace), variant, 8));
+                }
+            }
         }
     }
     out
@@ -712,19 +723,24 @@ impl EvalReport {
             (Table::KScaling, "k-scaling (VeriSpace)"),
             (Table::Ablations, "Ablations (k = 8)"),
             (Table::Ood, "Out of distribution"),
+            (
+                Table::OodNoDepth,
+                "Out of distribution, with and without 3D input",
+            ),
         ] {
             let rows = self.rows(table);
             if rows.is_empty() {
                 continue;
             }
             out += &format!("### {title}\n\n");
-            out += &task_header(if table == Table::Ood {
+            let per_variant = matches!(table, Table::Ood | Table::OodNoDepth);
+            out += &task_header(if per_variant {
                 "method, variant"
             } else {
                 "method"
             });
             for (m, v, k) in rows {
-                let label = if table == Table::Ood {
+                let label = if per_variant {
                     format!("{m} (k = {k}), {v}")
                 } else {
                     format!("{m} (k = {k})")
@@ -819,7 +835,13 @@ mod tests {
     fn each_cell_is_planned_once_per_table_and_methods_have_checkpoints() {
         let options = EvalOptions {
             episodes: 1,
-            tables: vec![Table::Main, Table::KScaling, Table::Ablations, Table::Ood],
+            tables: vec![
+                Table::Main,
+                Table::KScaling,
+                Table::Ablations,
+                Table::Ood,
+                Table::OodNoDepth,
+            ],
             tasks: Task::ALL.to_vec(),
             policy: "p".into(),
             models: "models".into(),
@@ -835,7 +857,10 @@ mod tests {
             progress: false,
         };
         let plan = plan(&options);
-        assert_eq!(plan.len(), 3 + 6 + 6 + 2 * Variant::ALL.len());
+        assert_eq!(
+            plan.len(),
+            3 + 6 + 6 + 2 * Variant::ALL.len() + 3 * Variant::ALL.len()
+        );
         assert!(plan
             .iter()
             .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));
@@ -845,6 +870,22 @@ mod tests {
             selection,
             augment: 0,
         };
+        // Only the table that asks for it runs RGB alone out of distribution.
+        for variant in Variant::ALL {
+            let tables_with_no_depth: Vec<Table> = plan
+                .iter()
+                .filter(|(_, m, v, k)| {
+                    *m == no_depth(Selection::Argmax) && *v == variant && *k == 8
+                })
+                .map(|(t, ..)| *t)
+                .collect();
+            let expected: &[Table] = if variant == Variant::Nominal {
+                &[Table::Main, Table::Ablations, Table::OodNoDepth]
+            } else {
+                &[Table::OodNoDepth]
+            };
+            assert_eq!(tables_with_no_depth, expected, "{variant:?}");
+        }
         assert_eq!(
             no_depth(Selection::GripperMajority).checkpoint(Path::new("models")),
             Some(PathBuf::from("models/verispace-no-depth"))

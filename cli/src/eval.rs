@@ -424,16 +424,12 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
                     out.push((*table, verifier(v), Variant::Nominal, 8));
                 }
             }
-            Table::Ood => {
+            Table::Ood | Table::OodNoDepth => {
                 for variant in Variant::ALL {
                     out.push((*table, Method::Base, variant, 1));
-                    out.push((*table, verifier(Verispace), variant, 8));
-                }
-            }
-            Table::OodNoDepth => {
-                for variant in Variant::ALL {
-                    out.push((*table, Method::Base, variant, 1));
-                    out.push((*table, verifier(NoDepth), variant, 8));
+                    if *table == Table::OodNoDepth {
+                        out.push((*table, verifier(NoDepth), variant, 8));
+                    }
                     out.push((*table, verifier(Verispace), variant, 8));
                 }
             }

@@ -54,6 +54,7 @@ use candle_nn::{Optimizer, VarMap};
 use indicatif::ProgressBar;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use verispace_common::action::ACTION_DIM;
 use verispace_common::{Action, Limits, Observation};
@@ -549,7 +550,7 @@ pub fn build_examples(
                         .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
                         .collect();
                     let costs = if options.labels == Labels::Outcome {
-                        let mut greedy = |e: &Episode| -> anyhow::Result<Action> {
+                        let greedy = |e: &Episode| -> anyhow::Result<Action> {
                             let frame = e.render();
                             let input = policy.input(
                                 &frame.rgb,
@@ -557,11 +558,16 @@ pub fn build_examples(
                                 frame.height,
                                 task.instruction(),
                             )?;
-                            Ok(policy.sample(&input, 1, 0.0, rng)?[0])
+                            Ok(policy.greedy(&input)?)
                         };
+                        // Each candidate runs on its own copy of the episode and the policy's
+                        // greedy steps draw nothing at random, so the candidates are costed
+                        // in parallel (rayon, `RAYON_NUM_THREADS`) with the result of costing
+                        // them one after another: the renders and policy steps of the lead
+                        // are most of the data's time.
                         let costs = candidates
-                            .iter()
-                            .map(|c| episode.steps_after(c, options.policy_lead, &mut greedy))
+                            .par_iter()
+                            .map(|c| episode.steps_after(c, options.policy_lead, greedy))
                             .collect::<anyhow::Result<Vec<_>>>()?;
                         Some(costs)
                     } else {

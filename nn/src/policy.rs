@@ -27,7 +27,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
-use rand::Rng;
+use rand::{Rng, SeedableRng};
 use serde::{Deserialize, Serialize};
 use verispace_common::action::ACTION_DIM;
 use verispace_common::Action;
@@ -361,6 +361,14 @@ impl BasePolicy {
                     .map_err(|e| PolicyModelError::Actions(e.to_string()))
             })
             .collect()
+    }
+
+    /// The greedy action for `input`: every dimension's most likely token. It draws nothing at
+    /// random, so callers on several threads share no generator and get the same action.
+    pub fn greedy(&self, input: &PolicyInput) -> std::result::Result<Action, PolicyModelError> {
+        // At temperature 0 every token is the argmax and the generator is never drawn from.
+        let mut never_drawn = rand::rngs::StdRng::seed_from_u64(0);
+        Ok(self.sample(input, 1, 0.0, &mut never_drawn)?.remove(0))
     }
 
     /// `[batch, 6]` placeholder ids: the inputs of the action positions in parallel decoding.

@@ -240,8 +240,26 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     // (greedy steps draw nothing from the generator) cost what the policy's steps add, and
     // the pairs still follow the costs.
     options.policy_lead = 3;
-    let led = first_carrot_examples(&policy, &options);
+    let pool = |threads| {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap()
+    };
+    let led = pool(4).install(|| first_carrot_examples(&policy, &options));
     assert!(!led.is_empty());
+    // The candidates of a timestep are costed in parallel; one after another they cost the
+    // same, and give the same pairs.
+    let serial = pool(1).install(|| first_carrot_examples(&policy, &options));
+    assert_eq!(serial.len(), led.len());
+    for (s, p) in serial.iter().zip(&led) {
+        assert_eq!(
+            (&s.costs, &s.pairs),
+            (&p.costs, &p.pairs),
+            "step {}",
+            p.observation.step
+        );
+    }
     let mut changed = 0;
     for e in &led {
         let step = e.observation.step;

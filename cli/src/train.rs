@@ -39,7 +39,9 @@
 //! (other seeds).
 //!
 //! **Repeatable.** `--seed` draws the fresh weights (`verispace_nn::seeded`), the candidates
-//! and the batch order, so the same command on the same data trains the same weights.
+//! and the batch order, so the same command on the same data trains the same weights. The
+//! outcome labels cost a timestep's candidates in parallel, which draws nothing at random, so
+//! the thread count changes the time, not the result.
 //!
 //! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and

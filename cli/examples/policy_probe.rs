@@ -4,7 +4,6 @@
 //! `docs/experiments/base-policy.md` comes from it:
 //! `cargo run --release --example policy_probe -- CHECKPOINT FIRST_SEED`.
 
-use rand::SeedableRng;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -12,7 +11,6 @@ fn main() -> anyhow::Result<()> {
         std::path::Path::new(&args[1]),
         &candle_core::Device::Cpu,
     )?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let (mut agree, mut n) = ([0; 3], [0; 3]);
     for task in Task::ALL {
         let base: u64 = args[2].parse()?;
@@ -22,7 +20,7 @@ fn main() -> anyhow::Result<()> {
                 let frame = ep.render();
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                let a = policy.sample(&input, 1, 0.0, &mut rng)?[0];
+                let a = policy.greedy(&input)?;
                 let e = expert::act(ep.world());
                 for d in 0..3 {
                     if e.0[d].abs() > 0.01 {

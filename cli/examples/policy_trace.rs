@@ -9,7 +9,6 @@
 //! `cargo run --release --example policy_trace -- CHECKPOINT FIRST_SEED EPISODES`.
 
 use nalgebra::Vector3;
-use rand::SeedableRng;
 use verispace_sim::world::{wrap, Role};
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -22,7 +21,6 @@ fn main() -> anyhow::Result<()> {
     let first: u64 = args[2].parse()?;
     let episodes: u64 = args[3].parse()?;
     let verbose = std::env::var("TRACE_STEPS").is_ok();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     for task in Task::ALL {
         let mut grasped_eps = 0;
         let mut closes_near = 0;
@@ -38,7 +36,7 @@ fn main() -> anyhow::Result<()> {
                 let frame = ep.render();
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                let a = policy.sample(&input, 1, 0.0, &mut rng)?[0];
+                let a = policy.greedy(&input)?;
                 let w = ep.world();
                 let ee = w.ee_pose();
                 let holding = w.held() == Some(s);

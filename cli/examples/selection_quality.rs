@@ -94,7 +94,7 @@ fn main() -> anyhow::Result<()> {
                 let frame = ep.render();
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-                let greedy = policy.sample(&input, 1, 0.0, &mut rng)?.remove(0);
+                let greedy = policy.greedy(&input)?;
                 let candidates = policy.sample(&input, k, tau, &mut rng)?;
                 let observation = ep.observation("selection", &frame, step);
                 let prefix = verifier.encode_prefix(&observation)?;

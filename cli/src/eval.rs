@@ -318,7 +318,7 @@ pub fn run_episode(
                     )?
                 }
             }
-            _ => policy.sample(&input, 1, 0.0, rng)?[0],
+            _ => policy.greedy(&input)?,
         };
         step_ms.push(started.elapsed().as_secs_f64() * 1e3);
         episode.step(&action);

@@ -233,6 +233,13 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
         let obs = protocol::encode(&bench_observation(step));
         let t = Instant::now();
         publisher.put(obs).await.map_err(anyhow::Error::msg)?;
+        // With the action's arrival below, this puts the robot's side of a step in the logs
+        // (`docs/experiments/step_timeline.py` lines it up with the other processes').
+        tracing::debug!(
+            step,
+            put_ms = t.elapsed().as_secs_f64() * 1e3,
+            "observation published"
+        );
         let end = t + Duration::from_secs(5);
         loop {
             let left = end.saturating_duration_since(Instant::now());
@@ -249,6 +256,7 @@ async fn measure(router: &Router, k: u32, replicas: usize, steps: usize) -> anyh
             if msg.step != step {
                 continue;
             }
+            tracing::debug!(step, "action received");
             anyhow::ensure!(
                 msg.verified && !msg.flags.degraded,
                 "step {step} was not fully verified: {:?}",

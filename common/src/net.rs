@@ -79,25 +79,58 @@ impl ZenohSettings {
     }
 }
 
+/// The reply to one query, sent from whichever thread finishes the work: sending only queues
+/// the message for zenoh's transmission, so it needs no async context. Dropping a responder
+/// unsent finalises the query without a reply, which the querier sees as the replier gone.
+pub struct Responder {
+    query: zenoh::query::Query,
+    what: &'static str,
+}
+
+impl Responder {
+    /// Sends `result`: the reply bincode-encoded (see [`crate::internal`]), or the
+    /// [`ErrorReply`](crate::internal::ErrorReply) as an error reply.
+    pub fn send<T: Serialize>(self, result: Result<T, crate::internal::ErrorReply>) {
+        use zenoh::Wait;
+        let what = self.what;
+        let sent = match result {
+            Ok(reply) => self
+                .query
+                .reply(
+                    self.query.key_expr().clone(),
+                    crate::internal::encode(&reply),
+                )
+                .express(true)
+                .wait(),
+            Err(err) => {
+                tracing::warn!(kind = %err.kind, message = %err.message, "{what} request failed");
+                self.query.reply_err(crate::internal::encode(&err)).wait()
+            }
+        };
+        if let Err(e) = sent {
+            tracing::warn!(error = %e, "could not reply to a {what} request");
+        }
+    }
+}
+
 /// Declares a queryable on `key` that answers every query in its own task, until the returned
-/// handle is dropped: `handle` gets the payload and returns the reply, sent bincode-encoded
-/// (see [`crate::internal`]), or an [`ErrorReply`](crate::internal::ErrorReply), sent as an
-/// error reply. `what` names the requests in logs. Must be called within a tokio runtime,
-/// which runs the tasks.
+/// handle is dropped: `handle` gets the payload and the query's [`Responder`], and returns the
+/// task. `what` names the requests in logs. Must be called within a tokio runtime, which runs
+/// the tasks.
 ///
 /// Queries are taken in zenoh's callback, which only starts the task: a channel between
 /// zenoh's receiving thread and a serving loop would cost one more thread wake-up on the
-/// critical path of every control step.
-pub async fn answer_internal_queries<T, F, Fut>(
+/// critical path of every control step. For the same reason the task may hand the responder to
+/// the thread that computes the reply instead of waiting for that thread.
+pub async fn answer_internal_queries<F, Fut>(
     session: &zenoh::Session,
     key: &str,
     what: &'static str,
     handle: F,
 ) -> zenoh::Result<zenoh::query::Queryable<()>>
 where
-    T: Serialize + Send + 'static,
-    F: Fn(Vec<u8>) -> Fut + Send + Sync + 'static,
-    Fut: std::future::Future<Output = Result<T, crate::internal::ErrorReply>> + Send + 'static,
+    F: Fn(Vec<u8>, Responder) -> Fut + Send + Sync + 'static,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
 {
     let runtime = tokio::runtime::Handle::current();
     session
@@ -108,24 +141,7 @@ where
                 .payload()
                 .map(|p| p.to_bytes().into_owned())
                 .unwrap_or_default();
-            let work = handle(bytes);
-            runtime.spawn(async move {
-                let sent = match work.await {
-                    Ok(reply) => {
-                        query
-                            .reply(query.key_expr().clone(), crate::internal::encode(&reply))
-                            .express(true)
-                            .await
-                    }
-                    Err(err) => {
-                        tracing::warn!(kind = %err.kind, message = %err.message, "{what} request failed");
-                        query.reply_err(crate::internal::encode(&err)).await
-                    }
-                };
-                if let Err(e) = sent {
-                    tracing::warn!(error = %e, "could not reply to a {what} request");
-                }
-            });
+            runtime.spawn(handle(bytes, Responder { query, what }));
         })
         .await
 }

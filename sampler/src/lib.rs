@@ -269,7 +269,7 @@ pub async fn run(
         &session,
         &keys::sampler(&config.id),
         "sample",
-        move |bytes| {
+        move |bytes, responder| {
             let (policy, cache, session, metrics, config) = (
                 serving_policy.clone(),
                 cache.clone(),
@@ -278,10 +278,12 @@ pub async fn run(
                 serving_config.clone(),
             );
             async move {
-                answer(
-                    &bytes, &config, &*policy, &cache, &session, patience, &metrics,
+                responder.send(
+                    answer(
+                        &bytes, &config, &*policy, &cache, &session, patience, &metrics,
+                    )
+                    .await,
                 )
-                .await
             }
         },
     )

@@ -28,7 +28,7 @@ use tokio::sync::Semaphore;
 use tokio_util::sync::CancellationToken;
 use tracing::Instrument;
 use verispace_common::internal::{self, CandidateSet, ErrorReply, ScoreReply, ScoreRequest};
-use verispace_common::net::ZenohSettings;
+use verispace_common::net::{Responder, ZenohSettings};
 use verispace_common::observation_cache::{ObservationCache, Patience};
 use verispace_common::{keys, telemetry, validate, Action, InputError, Limits, Observation};
 
@@ -295,10 +295,7 @@ where
         &session,
         &keys::score(&id),
         "score",
-        move |bytes| {
-            let ctx = ctx.clone();
-            async move { ctx.answer(&bytes).await }
-        },
+        move |bytes, responder| ctx.clone().answer(bytes, responder),
     )
     .await?;
     let _token = session
@@ -337,8 +334,9 @@ impl<S: Scorer> Ctx<S> {
     }
 
     /// The candidates `req` asks to score: its own, or its share of the set the sampler
-    /// publishes, once that has arrived.
-    async fn share_of(&self, req: &ScoreRequest) -> Result<Vec<Action>, ErrorReply> {
+    /// publishes, waiting for it until the request's `wait_ms` (at most `max_share_wait_ms`)
+    /// after `received`. Blocks while it waits.
+    fn share_of(&self, req: &ScoreRequest, received: Instant) -> Result<Vec<Action>, ErrorReply> {
         let Some(share) = req.published else {
             return Ok(req.candidates.iter().map(|c| c.action).collect());
         };
@@ -346,8 +344,7 @@ impl<S: Scorer> Ctx<S> {
         let wait = Duration::from_millis((share.wait_ms as u64).min(self.config.max_share_wait_ms));
         let set = self
             .published
-            .wait(&req.robot, req.step, share.tag, wait)
-            .await;
+            .wait_blocking(&req.robot, req.step, share.tag, received + wait);
         self.metrics.share_wait.observe(t.elapsed().as_secs_f64());
         let outcome = |label: &str, message: String| {
             self.metrics.requests.with_label_values(&[label]).inc();
@@ -392,7 +389,69 @@ impl<S: Scorer> Ctx<S> {
         }
     }
 
-    async fn answer(&self, bytes: &[u8]) -> Result<ScoreReply, ErrorReply> {
+    fn model_error(&self, message: String) -> ErrorReply {
+        self.metrics
+            .requests
+            .with_label_values(&["model_error"])
+            .inc();
+        ErrorReply {
+            kind: "model".into(),
+            message,
+        }
+    }
+
+    /// Takes `req`'s candidates (waiting for a published share) and scores them against
+    /// `scene`, on the calling blocking thread.
+    fn score_share(
+        &self,
+        req: &ScoreRequest,
+        scene: &S::Scene,
+        received: Instant,
+        scene_wait: Duration,
+        fetched: bool,
+    ) -> Result<ScoreReply, ErrorReply> {
+        let actions = self.share_of(req, received)?;
+        // A share of a set shorter than the `k` it was split from holds fewer.
+        let n = actions.len();
+        // Acquired here rather than before the wait, so a share waiting for the sampler does
+        // not hold the model from another robot's scene.
+        let permit = futures::executor::block_on(self.compute.clone().acquire_owned())
+            .map_err(|e| self.model_error(e.to_string()))?;
+        let t = Instant::now();
+        let scored = self
+            .scorer
+            .score(scene, &actions)
+            .map_err(|e| self.model_error(e.to_string()))?;
+        drop(permit);
+        let score_time = t.elapsed();
+        if scored.scores.len() != n {
+            return Err(self.model_error(format!(
+                "the model returned {} scores for {n} candidates",
+                scored.scores.len()
+            )));
+        }
+        if let Some(i) = scored.scores.iter().position(|s| !s.is_finite()) {
+            return Err(self.model_error(format!(
+                "the model returned a non-finite score for candidate {i}"
+            )));
+        }
+        self.metrics.score.observe(score_time.as_secs_f64());
+        self.metrics.candidates.inc_by(n as u64);
+        self.metrics.requests.with_label_values(&["ok"]).inc();
+        tracing::debug!(score_ms = score_time.as_secs_f32() * 1e3, "scored");
+        Ok(ScoreReply {
+            replica: self.config.id.clone(),
+            scores: scored.scores,
+            reasoning: scored.reasoning,
+            scene_wait_ms: scene_wait.as_secs_f32() * 1e3,
+            score_ms: score_time.as_secs_f32() * 1e3,
+            fetched_observation: fetched,
+        })
+    }
+
+    /// Decodes and checks a score request; returns it with the number of candidates it asks
+    /// to score.
+    fn read_request(&self, bytes: &[u8]) -> Result<(ScoreRequest, usize), ErrorReply> {
         let limits = &self.config.limits;
         validate::check_message_size("score request", bytes.len(), limits)
             .map_err(|e| self.reject(e))?;
@@ -437,87 +496,51 @@ impl<S: Scorer> Ctx<S> {
                 index: i,
             }));
         }
+        Ok((req, n))
+    }
 
+    async fn answer(self: Arc<Self>, bytes: Vec<u8>, responder: Responder) {
+        let (req, n) = match self.read_request(&bytes) {
+            Ok(read) => read,
+            Err(e) => return responder.send::<ScoreReply>(Err(e)),
+        };
         let span = tracing::info_span!("score", robot = %req.robot, step = req.step, n);
         async move {
             tracing::debug!("request received");
-            let t0 = Instant::now();
-            // The scene and a published share are awaited together: both are usually under way.
-            let scene = async {
-                let r = self
-                    .cache
-                    .obtain(&self.session, &req.robot, req.step, self.patience)
-                    .await;
-                (r, t0.elapsed())
-            };
-            let ((scene, scene_wait), actions) = tokio::join!(scene, self.share_of(&req));
-            let actions = actions?;
-            // A share of a set shorter than the `k` it was split from holds fewer.
-            let n = actions.len();
-            let (scene, fetched) = scene.map_err(|e| {
-                self.metrics
-                    .requests
-                    .with_label_values(&["unavailable"])
-                    .inc();
-                ErrorReply {
-                    kind: "unavailable".into(),
-                    message: e.to_string(),
+            let received = Instant::now();
+            // The scene is usually encoded before a published share arrives, so it is awaited
+            // first, and the share on the thread that scores it.
+            let obtained = self
+                .cache
+                .obtain(&self.session, &req.robot, req.step, self.patience)
+                .await;
+            let (scene, fetched) = match obtained {
+                Ok(got) => got,
+                Err(e) => {
+                    self.metrics
+                        .requests
+                        .with_label_values(&["unavailable"])
+                        .inc();
+                    return responder.send::<ScoreReply>(Err(ErrorReply {
+                        kind: "unavailable".into(),
+                        message: e.to_string(),
+                    }));
                 }
-            })?;
+            };
+            let scene_wait = received.elapsed();
             if fetched {
                 self.metrics.fetched.inc();
             }
             self.metrics.scene_wait.observe(scene_wait.as_secs_f64());
 
-            let model_error = |message: String| {
-                self.metrics
-                    .requests
-                    .with_label_values(&["model_error"])
-                    .inc();
-                ErrorReply {
-                    kind: "model".into(),
-                    message,
-                }
-            };
-            let permit = self
-                .compute
-                .clone()
-                .acquire_owned()
-                .await
-                .map_err(|e| model_error(e.to_string()))?;
-            let t1 = Instant::now();
-            let scorer = self.scorer.clone();
-            let scored = tokio::task::spawn_blocking(move || {
-                let _permit = permit;
-                scorer.score(&scene, &actions)
-            })
-            .await
-            .map_err(|e| model_error(e.to_string()))?
-            .map_err(|e| model_error(e.to_string()))?;
-            let score_time = t1.elapsed();
-            if scored.scores.len() != n {
-                return Err(model_error(format!(
-                    "the model returned {} scores for {n} candidates",
-                    scored.scores.len()
-                )));
-            }
-            if let Some(i) = scored.scores.iter().position(|s| !s.is_finite()) {
-                return Err(model_error(format!(
-                    "the model returned a non-finite score for candidate {i}"
-                )));
-            }
-            self.metrics.score.observe(score_time.as_secs_f64());
-            self.metrics.candidates.inc_by(n as u64);
-            self.metrics.requests.with_label_values(&["ok"]).inc();
-            tracing::debug!(score_ms = score_time.as_secs_f32() * 1e3, "scored");
-            Ok(ScoreReply {
-                replica: self.config.id.clone(),
-                scores: scored.scores,
-                reasoning: scored.reasoning,
-                scene_wait_ms: scene_wait.as_secs_f32() * 1e3,
-                score_ms: score_time.as_secs_f32() * 1e3,
-                fetched_observation: fetched,
-            })
+            // The scoring thread sends the reply itself: handing it back to this task first
+            // would cost one more thread wake-up on the step's critical path.
+            let (ctx, span) = (self.clone(), tracing::Span::current());
+            tokio::task::spawn_blocking(move || {
+                span.in_scope(|| {
+                    responder.send(ctx.score_share(&req, &scene, received, scene_wait, fetched))
+                })
+            });
         }
         .instrument(span)
         .await

@@ -4,18 +4,22 @@
 //! before they exist (`internal::PublishedShare`); the sampler publishes the set the moment it
 //! has it, and the replica scores its share straight from that publication. Either may come
 //! first, so sets are kept (the most recent [`PublishedSets::CAPACITY`]) and requests wait.
+//!
+//! A request waits on the blocking thread that will score its share, and zenoh's receiving
+//! thread, which inserts the set, wakes that thread directly: waking an async task first, which
+//! would then hand the scoring to a blocking thread, costs one more thread wake-up between the
+//! sampler's publication and the scoring, and every replica of the step makes it at once.
 
 use std::collections::VecDeque;
-use std::sync::{Arc, Mutex};
-use std::time::Duration;
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::Instant;
 
-use tokio::sync::Notify;
 use verispace_common::internal::CandidateSet;
 
 /// The most recent candidate sets, across robots.
 pub struct PublishedSets {
     sets: Mutex<VecDeque<Arc<CandidateSet>>>,
-    arrived: Notify,
+    arrived: Condvar,
 }
 
 impl PublishedSets {
@@ -26,7 +30,7 @@ impl PublishedSets {
     pub fn new() -> Arc<Self> {
         Arc::new(PublishedSets {
             sets: Mutex::new(VecDeque::with_capacity(Self::CAPACITY)),
-            arrived: Notify::new(),
+            arrived: Condvar::new(),
         })
     }
 
@@ -38,39 +42,29 @@ impl PublishedSets {
         }
         sets.push_back(Arc::new(set));
         drop(sets);
-        self.arrived.notify_waiters();
+        self.arrived.notify_all();
     }
 
-    fn find(&self, robot: &str, step: u64, tag: u64) -> Option<Arc<CandidateSet>> {
-        self.sets
-            .lock()
-            .expect("set lock")
-            .iter()
-            .rev()
-            .find(|s| s.step == step && s.tag == tag && s.robot == robot)
-            .cloned()
-    }
-
-    /// The set published for `robot`'s `step` under `tag`, waiting up to `wait` for it.
-    pub async fn wait(
+    /// The set published for `robot`'s `step` under `tag`, waiting until `deadline` for it.
+    /// Blocks the calling thread: call it where the share will be scored.
+    pub fn wait_blocking(
         &self,
         robot: &str,
         step: u64,
         tag: u64,
-        wait: Duration,
+        deadline: Instant,
     ) -> Option<Arc<CandidateSet>> {
-        let deadline = tokio::time::Instant::now() + wait;
+        let mut sets = self.sets.lock().expect("set lock");
         loop {
-            // Registered before looking, so a set inserted in between still wakes this wait.
-            let notified = self.arrived.notified();
-            tokio::pin!(notified);
-            notified.as_mut().enable();
-            if let Some(set) = self.find(robot, step, tag) {
-                return Some(set);
+            if let Some(set) = sets
+                .iter()
+                .rev()
+                .find(|s| s.step == step && s.tag == tag && s.robot == robot)
+            {
+                return Some(set.clone());
             }
-            if tokio::time::timeout_at(deadline, notified).await.is_err() {
-                return None;
-            }
+            let left = deadline.checked_duration_since(Instant::now())?;
+            sets = self.arrived.wait_timeout(sets, left).expect("set lock").0;
         }
     }
 }
@@ -78,6 +72,7 @@ impl PublishedSets {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use std::time::Duration;
     use verispace_common::Action;
 
     fn set(robot: &str, step: u64, tag: u64) -> CandidateSet {
@@ -90,32 +85,36 @@ mod tests {
         }
     }
 
-    #[tokio::test]
-    async fn a_wait_finds_a_set_published_before_or_after_it() {
-        let sets = PublishedSets::new();
-        sets.insert(set("arm", 1, 7));
-        let long = Duration::from_secs(5);
-        assert!(sets.wait("arm", 1, 7, long).await.is_some());
-        let later = {
-            let sets = sets.clone();
-            tokio::spawn(async move { sets.wait("arm", 2, 7, long).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
-        sets.insert(set("arm", 2, 8));
-        sets.insert(set("arm", 2, 7));
-        assert_eq!(later.await.unwrap().map(|s| s.tag), Some(7));
+    fn within(ms: u64) -> Instant {
+        Instant::now() + Duration::from_millis(ms)
     }
 
-    #[tokio::test]
-    async fn a_wait_gives_up_and_old_sets_are_forgotten() {
+    #[test]
+    fn a_wait_finds_a_set_published_before_or_after_it() {
         let sets = PublishedSets::new();
-        let short = Duration::from_millis(20);
-        assert!(sets.wait("arm", 1, 7, short).await.is_none());
+        sets.insert(set("arm", 1, 7));
+        assert!(sets.wait_blocking("arm", 1, 7, within(5000)).is_some());
+        let later = {
+            let sets = sets.clone();
+            std::thread::spawn(move || sets.wait_blocking("arm", 2, 7, within(5000)))
+        };
+        std::thread::sleep(Duration::from_millis(20));
+        sets.insert(set("arm", 2, 8));
+        sets.insert(set("arm", 2, 7));
+        assert_eq!(later.join().unwrap().map(|s| s.tag), Some(7));
+    }
+
+    #[test]
+    fn a_wait_gives_up_and_old_sets_are_forgotten() {
+        let sets = PublishedSets::new();
+        let t = Instant::now();
+        assert!(sets.wait_blocking("arm", 1, 7, within(20)).is_none());
+        assert!(t.elapsed() >= Duration::from_millis(20));
         for step in 0..=PublishedSets::CAPACITY as u64 {
             sets.insert(set("arm", step, 7));
         }
-        assert!(sets.wait("arm", 0, 7, short).await.is_none());
-        assert!(sets.wait("arm", 1, 7, short).await.is_some());
-        assert!(sets.wait("other", 1, 7, short).await.is_none());
+        assert!(sets.wait_blocking("arm", 0, 7, within(20)).is_none());
+        assert!(sets.wait_blocking("arm", 1, 7, within(20)).is_some());
+        assert!(sets.wait_blocking("other", 1, 7, within(20)).is_none());
     }
 }

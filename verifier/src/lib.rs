@@ -257,6 +257,7 @@ where
         .start_feed(&session, metrics.rejected.clone(), shutdown.clone())
         .await?;
     let published = PublishedSets::new();
+    let shutting_down = published.clone();
     // Candidate sets are small and decoding one takes microseconds, so it happens in zenoh's
     // callback: the share waiting for the set is woken straight from zenoh's receiving thread,
     // without a channel and a task between them.
@@ -307,6 +308,7 @@ where
 
     shutdown.cancelled().await;
     feed.abort();
+    shutting_down.close();
     let _ = session.close().await;
     let _ = http.await;
     Ok(())
@@ -415,7 +417,7 @@ impl<S: Scorer> Ctx<S> {
         let n = actions.len();
         // Acquired here rather than before the wait, so a share waiting for the sampler does
         // not hold the model from another robot's scene.
-        let permit = futures::executor::block_on(self.compute.clone().acquire_owned())
+        let permit = futures::executor::block_on(self.compute.acquire())
             .map_err(|e| self.model_error(e.to_string()))?;
         let t = Instant::now();
         let scored = self

@@ -11,6 +11,7 @@
 //! sampler's publication and the scoring, and every replica of the step makes it at once.
 
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Instant;
 
@@ -20,6 +21,8 @@ use verispace_common::internal::CandidateSet;
 pub struct PublishedSets {
     sets: Mutex<VecDeque<Arc<CandidateSet>>>,
     arrived: Condvar,
+    /// Set on shutdown: no wait outlives the replica's serving.
+    closed: AtomicBool,
 }
 
 impl PublishedSets {
@@ -31,6 +34,7 @@ impl PublishedSets {
         Arc::new(PublishedSets {
             sets: Mutex::new(VecDeque::with_capacity(Self::CAPACITY)),
             arrived: Condvar::new(),
+            closed: AtomicBool::new(false),
         })
     }
 
@@ -45,7 +49,17 @@ impl PublishedSets {
         self.arrived.notify_all();
     }
 
-    /// The set published for `robot`'s `step` under `tag`, waiting until `deadline` for it.
+    /// Ends every wait, now and later, without a set: called on shutdown, so that no blocking
+    /// thread holds the runtime's exit until its deadline.
+    pub fn close(&self) {
+        // Under the lock, so a wait between its lookup and its sleep still sees the flag.
+        let _sets = self.sets.lock().expect("set lock");
+        self.closed.store(true, Ordering::Relaxed);
+        self.arrived.notify_all();
+    }
+
+    /// The set published for `robot`'s `step` under `tag`, waiting until `deadline` for it
+    /// (or until [`PublishedSets::close`]).
     /// Blocks the calling thread: call it where the share will be scored.
     pub fn wait_blocking(
         &self,
@@ -62,6 +76,9 @@ impl PublishedSets {
                 .find(|s| s.step == step && s.tag == tag && s.robot == robot)
             {
                 return Some(set.clone());
+            }
+            if self.closed.load(Ordering::Relaxed) {
+                return None;
             }
             let left = deadline.checked_duration_since(Instant::now())?;
             sets = self.arrived.wait_timeout(sets, left).expect("set lock").0;
@@ -116,5 +133,23 @@ mod tests {
         assert!(sets.wait_blocking("arm", 0, 7, within(20)).is_none());
         assert!(sets.wait_blocking("arm", 1, 7, within(20)).is_some());
         assert!(sets.wait_blocking("other", 1, 7, within(20)).is_none());
+    }
+
+    #[test]
+    fn closing_ends_the_waits() {
+        let sets = PublishedSets::new();
+        let waiting = {
+            let sets = sets.clone();
+            std::thread::spawn(move || {
+                let t = Instant::now();
+                (sets.wait_blocking("arm", 1, 7, within(5000)), t.elapsed())
+            })
+        };
+        std::thread::sleep(Duration::from_millis(20));
+        sets.close();
+        let (set, waited) = waiting.join().unwrap();
+        assert!(set.is_none());
+        assert!(waited < Duration::from_secs(2), "waited {waited:?}");
+        assert!(sets.wait_blocking("arm", 1, 7, within(5000)).is_none());
     }
 }

@@ -12,7 +12,6 @@ use std::time::Duration;
 
 use futures::future::BoxFuture;
 use futures::stream::{FuturesUnordered, StreamExt};
-use futures::FutureExt;
 use tokio::time::Instant;
 use verispace_common::internal::{IndexedAction, PublishedShare, ScoreReply, ScoreRequest};
 use verispace_common::Action;
@@ -26,7 +25,9 @@ pub enum AttemptError {
     Failed(String),
 }
 
-/// Sends one score request to one replica.
+/// Sends one score request to one replica. The request leaves when `score` is called, so
+/// that an early share is on its way before its candidates exist; the future only waits for
+/// the reply, and dropping it abandons the attempt.
 pub trait ScoreTransport: Send + Sync {
     fn score(
         &self,
@@ -72,18 +73,12 @@ pub struct Verified {
 /// [`split`], each naming its range of the set the sampler publishes, in flight.
 pub struct EarlyShares {
     k: usize,
-    /// Each share's replica, its range of the `k` and its request.
+    /// Each share's replica, its range of the `k` and its request, sent.
     shares: Vec<(String, std::ops::Range<usize>, InFlight)>,
 }
 
-/// A spawned score request, cancelled when dropped unread.
-struct InFlight(tokio::task::JoinHandle<Result<ScoreReply, AttemptError>>);
-
-impl Drop for InFlight {
-    fn drop(&mut self) {
-        self.0.abort();
-    }
-}
+/// A score request that has left, waiting for its reply.
+type InFlight = BoxFuture<'static, Result<ScoreReply, AttemptError>>;
 
 /// Sends each replica of `replicas` (the step's snapshot) its share of the `k` candidates the
 /// sampler will publish under `tag`, split and assigned exactly as [`verify`] will split and
@@ -122,8 +117,8 @@ pub fn send_shares(
                     wait_ms: wait.as_millis().min(u32::MAX as u128) as u32,
                 }),
             };
-            let reply = tokio::spawn(transport.score(&replica, request, wait));
-            (replica, range, InFlight(reply))
+            let reply = transport.score(&replica, request, wait);
+            (replica, range, reply)
         })
         .collect();
     EarlyShares { k, shares }
@@ -219,12 +214,7 @@ pub async fn verify(
         let timeout = share.max(policy.min_attempt).min(left);
         let fut = match sent {
             // The attempt's share of the deadline starts now, as for a request sent now.
-            Some(mut in_flight) => async move {
-                (&mut in_flight.0)
-                    .await
-                    .unwrap_or_else(|e| Err(AttemptError::Failed(e.to_string())))
-            }
-            .boxed(),
+            Some(in_flight) => in_flight,
             None => {
                 let request = ScoreRequest {
                     robot: robot.to_string(),
@@ -335,6 +325,7 @@ pub async fn verify(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use futures::FutureExt;
     use std::sync::Mutex;
 
     #[test]

@@ -724,50 +724,67 @@ async fn sample(
     Ok(reply)
 }
 
-/// One get to one queryable, first reply only, decoded as `T`.
-async fn query<T: serde::de::DeserializeOwned>(
+/// One get to one queryable, first reply only, decoded as `T`. The query leaves before this
+/// returns; the future only waits for the reply.
+///
+/// The reply is decoded in zenoh's callback, on its receiving thread, and handed to the
+/// waiting task through a oneshot: a reply channel read by a task of its own would cost one
+/// more thread wake-up between a replica's last score and the step's argmax.
+fn query<T: serde::de::DeserializeOwned + Send + 'static>(
     queriers: &Queriers,
     key: String,
     payload: Vec<u8>,
     timeout: Duration,
-) -> Result<T, AttemptError> {
-    let work = async {
-        let querier = queriers
-            .get(key)
-            .await
-            .map_err(|e| AttemptError::Failed(e.to_string()))?;
-        let replies = querier
+) -> BoxFuture<'static, Result<T, AttemptError>> {
+    use zenoh::Wait;
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let tx = Mutex::new(Some(tx));
+    let sent = queriers.get(key).and_then(|querier| {
+        querier
             .get()
             .payload(payload)
-            .await
-            .map_err(|e| AttemptError::Failed(e.to_string()))?;
-        let reply = replies
-            .recv_async()
-            .await
-            .map_err(|_| AttemptError::Failed("no reply (gone?)".into()))?;
-        match reply.result() {
-            Ok(sample) => internal::decode::<T>(&sample.payload().to_bytes())
-                .map_err(|e| AttemptError::Failed(format!("unreadable reply: {e}"))),
-            Err(err) => {
-                let bytes = err.payload().to_bytes();
-                match internal::decode::<ErrorReply>(&bytes) {
-                    Ok(e) => Err(AttemptError::Failed(format!("{}: {}", e.kind, e.message))),
-                    // zenoh's own error replies (a query timeout) are plain text.
-                    Err(_) => {
-                        let text = String::from_utf8_lossy(&bytes);
-                        if text.to_ascii_lowercase().contains("timeout") {
-                            Err(AttemptError::Timeout)
-                        } else {
-                            Err(AttemptError::Failed(text.into_owned()))
-                        }
+            .callback(move |reply| {
+                let first = tx.lock().expect("reply lock").take();
+                if let Some(tx) = first {
+                    let _ = tx.send(decode_reply::<T>(&reply));
+                }
+            })
+            .wait()
+    });
+    async move {
+        sent.map_err(|e| AttemptError::Failed(e.to_string()))?;
+        match tokio::time::timeout(timeout, rx).await {
+            Ok(Ok(reply)) => reply,
+            // zenoh dropped the callback without a reply: the query finished unanswered.
+            Ok(Err(_)) => Err(AttemptError::Failed("no reply (gone?)".into())),
+            Err(_) => Err(AttemptError::Timeout),
+        }
+    }
+    .boxed()
+}
+
+/// A reply's payload decoded as `T`, or the error it carries.
+fn decode_reply<T: serde::de::DeserializeOwned>(
+    reply: &zenoh::query::Reply,
+) -> Result<T, AttemptError> {
+    match reply.result() {
+        Ok(sample) => internal::decode::<T>(&sample.payload().to_bytes())
+            .map_err(|e| AttemptError::Failed(format!("unreadable reply: {e}"))),
+        Err(err) => {
+            let bytes = err.payload().to_bytes();
+            match internal::decode::<ErrorReply>(&bytes) {
+                Ok(e) => Err(AttemptError::Failed(format!("{}: {}", e.kind, e.message))),
+                // zenoh's own error replies (a query timeout) are plain text.
+                Err(_) => {
+                    let text = String::from_utf8_lossy(&bytes);
+                    if text.to_ascii_lowercase().contains("timeout") {
+                        Err(AttemptError::Timeout)
+                    } else {
+                        Err(AttemptError::Failed(text.into_owned()))
                     }
                 }
             }
         }
-    };
-    match tokio::time::timeout(timeout, work).await {
-        Ok(r) => r,
-        Err(_) => Err(AttemptError::Timeout),
     }
 }
 
@@ -788,7 +805,10 @@ impl Queriers {
         }
     }
 
-    async fn get(&self, key: String) -> zenoh::Result<Arc<zenoh::query::Querier<'static>>> {
+    /// The querier of `key`, declared on first use. Declaring is synchronous in zenoh (its
+    /// `.await` only wraps `wait`), so a query can leave without an async context.
+    fn get(&self, key: String) -> zenoh::Result<Arc<zenoh::query::Querier<'static>>> {
+        use zenoh::Wait;
         if let Some(q) = self.declared.lock().expect("querier lock").get(&key) {
             return Ok(q.clone());
         }
@@ -800,7 +820,7 @@ impl Queriers {
                 .consolidation(ConsolidationMode::None)
                 .express(true)
                 .timeout(self.timeout)
-                .await?,
+                .wait()?,
         );
         Ok(self
             .declared
@@ -828,10 +848,12 @@ impl ScoreTransport for ZenohTransport {
         request: ScoreRequest,
         timeout: Duration,
     ) -> BoxFuture<'static, Result<ScoreReply, AttemptError>> {
-        let queriers = self.queriers.clone();
-        let key = keys::score(replica);
-        async move { query::<ScoreReply>(&queriers, key, internal::encode(&request), timeout).await }
-            .boxed()
+        query::<ScoreReply>(
+            &self.queriers,
+            keys::score(replica),
+            internal::encode(&request),
+            timeout,
+        )
     }
 }
 

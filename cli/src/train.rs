@@ -277,6 +277,14 @@ pub struct TrainOptions {
     /// Steps between checkpoints (and validation).
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
+    /// Serve the checkpoint that did best on the held-out episodes instead of the last one
+    /// (early stopping): with `--labels outcome` the one whose top-ranked candidate is most
+    /// often among the cheapest, otherwise the one with the highest pair accuracy; a tie goes
+    /// to the earlier checkpoint. The `--out` directory then holds that checkpoint, and its
+    /// subdirectory `last` the last one, which `--resume` continues from.
+    #[arg(long)]
+    #[serde(default)]
+    pub keep_best: bool,
     /// Seed of the fresh weights, the candidate sampling and the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -361,13 +369,41 @@ pub struct TrainReport {
     pub val_random_cheapest: Option<f32>,
     pub data_seconds: f64,
     pub train_seconds: f64,
+    /// The step of the checkpoint in `--out`, whose held-out figures the `val_` fields are:
+    /// the last one, or with `--keep-best` the best one.
+    pub served_step: usize,
+    /// Every checkpoint's held-out validation, a resumed run's earlier ones included.
+    pub checkpoints: Vec<CheckpointValidation>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 struct TrainState {
+    /// The last checkpoint's step.
     step: usize,
     options: TrainOptions,
+    /// Every checkpoint's held-out validation so far.
+    #[serde(default)]
+    checkpoints: Vec<CheckpointValidation>,
 }
+
+/// One checkpoint's held-out validation, in the report and the training state.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+pub struct CheckpointValidation {
+    pub step: usize,
+    pub val_pair_accuracy: f32,
+    pub val_chosen_cheapest: Option<f32>,
+}
+
+impl CheckpointValidation {
+    /// What `--keep-best` maximises.
+    fn merit(&self) -> f32 {
+        self.val_chosen_cheapest.unwrap_or(self.val_pair_accuracy)
+    }
+}
+
+/// The directory under `--out` that holds the last checkpoint when `--keep-best` serves an
+/// earlier one.
+pub const LAST_CHECKPOINT: &str = "last";
 
 /// One timestep: the observation, the candidates, their preferences and annotations.
 pub struct Example {
@@ -837,12 +873,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let policy = &replay.policy;
     let dagger = (replay.share > 0.0).then_some(&replay);
     let state_path = options.out.join("train_state.json");
-    let resume_from = if options.resume && state_path.exists() {
+    let last_dir = options.out.join(LAST_CHECKPOINT);
+    let (resume_from, mut checkpoints) = if options.resume && state_path.exists() {
         let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
             .with_context(|| format!("reading {}", state_path.display()))?;
-        Some(state.step)
+        (Some(state.step), state.checkpoints)
     } else {
-        None
+        (None, Vec::new())
     };
 
     let started = Instant::now();
@@ -907,9 +944,17 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         })
         .transpose()?;
     match resume_from {
-        Some(_) => weights
-            .load(options.out.join("model.safetensors"))
-            .with_context(|| format!("loading {}/model.safetensors", options.out.display()))?,
+        Some(_) => {
+            // A run with `--keep-best` left its last checkpoint beside the best one.
+            let dir = if options.keep_best && last_dir.join("model.safetensors").exists() {
+                &last_dir
+            } else {
+                &options.out
+            };
+            weights
+                .load(dir.join("model.safetensors"))
+                .with_context(|| format!("loading {}/model.safetensors", dir.display()))?
+        }
         None => init_from_policy(&weights, &options.policy, &device)?,
     }
     let trainable: Vec<candle_core::Var> = {
@@ -937,11 +982,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let mut order = StdRng::seed_from_u64(options.seed.wrapping_add(1 + first_step as u64));
     let train_bar = bar(options.steps, options.progress, "steps");
     train_bar.set_position(first_step as u64);
-    let save = |step: usize| -> anyhow::Result<()> {
-        checkpoint::save(&options.out, &model, &stats, &text, &weights)?;
+    let save_state = |step: usize, checkpoints: &[CheckpointValidation]| -> anyhow::Result<()> {
         let state = TrainState {
             step,
             options: options.clone(),
+            checkpoints: checkpoints.to_vec(),
         };
         std::fs::write(&state_path, serde_json::to_string_pretty(&state)? + "\n")?;
         Ok(())
@@ -949,6 +994,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let train_started = Instant::now();
     let mut recent = RunningMeans::<4>::default();
     let mut val: Option<Validation> = None;
+    // The checkpoint in `--out` and its validation, when this run measured it.
+    let mut served: Option<(usize, Validation)> = None;
     for step in first_step..options.steps {
         opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
         let mut losses = Vec::with_capacity(options.batch);
@@ -1001,7 +1048,24 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
             let v = validate(&model, &val_set)?;
             val = Some(v);
-            save(step + 1)?;
+            let record = CheckpointValidation {
+                step: step + 1,
+                val_pair_accuracy: v.pair_accuracy,
+                val_chosen_cheapest: v.chosen_cheapest,
+            };
+            let best_before = checkpoints
+                .iter()
+                .map(CheckpointValidation::merit)
+                .fold(f32::NEG_INFINITY, f32::max);
+            checkpoints.push(record);
+            if options.keep_best {
+                checkpoint::save(&last_dir, &model, &stats, &text, &weights)?;
+            }
+            if !options.keep_best || record.merit() > best_before {
+                checkpoint::save(&options.out, &model, &stats, &text, &weights)?;
+                served = Some((step + 1, v));
+            }
+            save_state(step + 1, &checkpoints)?;
             tracing::info!(
                 step = step + 1,
                 bt_loss = bt,
@@ -1018,9 +1082,21 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             );
         }
     }
-    let val = match val {
-        Some(v) => v,
-        None => validate(&model, &val_set)?,
+    let (served_step, val) = match served {
+        Some(served) => served,
+        // The best checkpoint is an earlier run's: validate it again.
+        None if options.keep_best && !checkpoints.is_empty() => {
+            let best = checkpoints.iter().fold(checkpoints[0], |best, c| {
+                if c.merit() > best.merit() {
+                    *c
+                } else {
+                    best
+                }
+            });
+            let model = checkpoint::load(&options.out, &device)?;
+            (best.step, validate(&model, &val_set)?)
+        }
+        None => (first_step, validate(&model, &val_set)?),
     };
     train_bar.finish();
     let [train_bt_loss, train_reasoning_loss, train_error_aux_loss, train_pair_accuracy] =
@@ -1057,6 +1133,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val_random_cheapest: val.random_cheapest,
         data_seconds,
         train_seconds: train_started.elapsed().as_secs_f64(),
+        served_step,
+        checkpoints,
     })
 }
 

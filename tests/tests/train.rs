@@ -6,7 +6,9 @@
 
 use candle_core::Device;
 use verispace_cli::collect::{demonstrate, Chooser, Dagger};
-use verispace_cli::train::{build_examples, train, Example, Labels, ModelVariant, TrainOptions};
+use verispace_cli::train::{
+    build_examples, train, CheckpointValidation, Example, Labels, ModelVariant, TrainOptions,
+};
 use verispace_sim::{EnvConfig, Task};
 use verispace_tests::fixtures::random_policy_checkpoint;
 use verispace_verifier::model::{checkpoint, prompt::Reasoning};
@@ -49,6 +51,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         error_aux: 0.5,
         reasoning_candidates: 2,
         checkpoint_every: 3,
+        keep_best: false,
         seed: 0,
         head_reads_action: true,
         action_point: true,
@@ -392,6 +395,105 @@ fn a_training_run_repeats_with_its_seed() {
     };
     assert_eq!(total(&again), 0.0, "the same seed trains the same weights");
     assert!(total(&other) > 0.0, "another seed trains other weights");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn keep_best_serves_the_best_held_out_checkpoint_and_resumes_from_the_last() {
+    let root = std::env::temp_dir().join(format!("verispace-train-best-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let mut options = TrainOptions {
+        variant: ModelVariant::NoSgar,
+        stride: 8,
+        candidates: 3,
+        steps: 4,
+        lr: 1e-2,
+        lambda: 0.0,
+        checkpoint_every: 1,
+        keep_best: true,
+        action_point: false,
+        sub_points: 1,
+        gripper_state: false,
+        keypoint_tokens: false,
+        ..tiny_options(policy_dir.clone(), root.join("best"))
+    };
+    let last = options.out.join(verispace_cli::train::LAST_CHECKPOINT);
+    let load =
+        |dir: &std::path::Path| std::fs::read(dir.join("model.safetensors")).expect("a checkpoint");
+    // The first of the best: a tie goes to the earlier checkpoint.
+    let best = |c: &[CheckpointValidation]| {
+        c.iter().fold(c[0], |b, x| {
+            if x.val_pair_accuracy > b.val_pair_accuracy {
+                *x
+            } else {
+                b
+            }
+        })
+    };
+
+    let report = train(&options).unwrap();
+    let steps: Vec<usize> = report.checkpoints.iter().map(|c| c.step).collect();
+    assert_eq!(steps, [1, 2, 3, 4]);
+    let chosen = best(&report.checkpoints);
+    assert_eq!(report.served_step, chosen.step, "{report:?}");
+    assert_eq!(report.val_pair_accuracy, chosen.val_pair_accuracy);
+    assert_eq!(state_step(&options.out), 4);
+    assert_eq!(
+        load(&options.out) == load(&last),
+        chosen.step == 4,
+        "--out holds the best checkpoint, {} the last",
+        last.display()
+    );
+
+    // The last checkpoint, as a plain run would have left it, resumed without --keep-best
+    // for reference.
+    let reference = root.join("reference");
+    std::fs::create_dir_all(&reference).unwrap();
+    for file in ["model.safetensors", "config.json", "tokenizer.json"] {
+        std::fs::copy(last.join(file), reference.join(file)).unwrap();
+    }
+    std::fs::copy(
+        options.out.join("train_state.json"),
+        reference.join("train_state.json"),
+    )
+    .unwrap();
+    train(&TrainOptions {
+        steps: 5,
+        resume: true,
+        keep_best: false,
+        out: reference.clone(),
+        ..options.clone()
+    })
+    .unwrap();
+
+    options.steps = 5;
+    options.resume = true;
+    let resumed = train(&options).unwrap();
+    assert_eq!(resumed.checkpoints.len(), 5);
+    assert_eq!(
+        resumed.checkpoints[..4]
+            .iter()
+            .map(|c| c.val_pair_accuracy)
+            .collect::<Vec<_>>(),
+        report
+            .checkpoints
+            .iter()
+            .map(|c| c.val_pair_accuracy)
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(
+        load(&last),
+        load(&reference),
+        "resumed from the last checkpoint"
+    );
+    let chosen = best(&resumed.checkpoints);
+    assert_eq!(resumed.served_step, chosen.step);
+    // Validated again from `--out` when the best is the first run's.
+    assert!(
+        (resumed.val_pair_accuracy - chosen.val_pair_accuracy).abs() < 1e-6,
+        "{resumed:?}"
+    );
     std::fs::remove_dir_all(&root).ok();
 }
 

@@ -399,6 +399,14 @@ impl CheckpointValidation {
     fn merit(&self) -> f32 {
         self.val_chosen_cheapest.unwrap_or(self.val_pair_accuracy)
     }
+
+    /// The checkpoint `--keep-best` serves among `checkpoints`: the first of the best.
+    fn best(checkpoints: &[CheckpointValidation]) -> Option<CheckpointValidation> {
+        checkpoints
+            .iter()
+            .copied()
+            .reduce(|best, c| if c.merit() > best.merit() { c } else { best })
+    }
 }
 
 /// The directory under `--out` that holds the last checkpoint when `--keep-best` serves an
@@ -1053,10 +1061,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                 val_pair_accuracy: v.pair_accuracy,
                 val_chosen_cheapest: v.chosen_cheapest,
             };
-            let best_before = checkpoints
-                .iter()
-                .map(CheckpointValidation::merit)
-                .fold(f32::NEG_INFINITY, f32::max);
+            let best_before =
+                CheckpointValidation::best(&checkpoints).map_or(f32::NEG_INFINITY, |b| b.merit());
             checkpoints.push(record);
             if options.keep_best {
                 checkpoint::save(&last_dir, &model, &stats, &text, &weights)?;
@@ -1085,18 +1091,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let (served_step, val) = match served {
         Some(served) => served,
         // The best checkpoint is an earlier run's: validate it again.
-        None if options.keep_best && !checkpoints.is_empty() => {
-            let best = checkpoints.iter().fold(checkpoints[0], |best, c| {
-                if c.merit() > best.merit() {
-                    *c
-                } else {
-                    best
-                }
-            });
-            let model = checkpoint::load(&options.out, &device)?;
-            (best.step, validate(&model, &val_set)?)
-        }
-        None => (first_step, validate(&model, &val_set)?),
+        None => match CheckpointValidation::best(&checkpoints).filter(|_| options.keep_best) {
+            Some(best) => {
+                let served = checkpoint::load(&options.out, &device)?;
+                (best.step, validate(&served, &val_set)?)
+            }
+            None => (first_step, validate(&model, &val_set)?),
+        },
     };
     train_bar.finish();
     let [train_bt_loss, train_reasoning_loss, train_error_aux_loss, train_pair_accuracy] =

@@ -11,8 +11,9 @@
 //! `--labels outcome` a pair is decided first by what each candidate costs the task: on a copy
 //! of the episode the candidate is executed and the scripted expert finishes the task, and the
 //! candidate after which it succeeds in fewer steps wins (one after which it fails loses to
-//! any that succeeds); candidates of equal cost fall back on the RMSE ([`outcome_pairs`]). The
-//! SGAR annotations of the step and of each candidate come from `verispace_sim::annotate`.
+//! any that succeeds); candidates of equal cost fall back on the RMSE ([`outcome_pairs`]), or
+//! with `--labels cost` make no pair. The SGAR annotations of the step and of each candidate
+//! come from `verispace_sim::annotate`.
 //! With `--dagger-share` the replay executes the base policy's action (greedy, or sampled at
 //! `--dagger-temperature`) on a share of the steps, so the examples also cover the states the
 //! policy drives into; with `--dagger-verifier` that action is a trained verifier's pick among
@@ -146,6 +147,16 @@ pub enum Labels {
     Rmse,
     /// The expert's steps to success after the candidate, the RMSE breaking ties.
     Outcome,
+    /// The expert's steps to success after the candidate alone: candidates of equal cost make
+    /// no pair, so every pair says which of two candidates costs the task less.
+    Cost,
+}
+
+impl Labels {
+    /// Whether every candidate is costed by a simulated completion.
+    pub fn costed(self) -> bool {
+        matches!(self, Labels::Outcome | Labels::Cost)
+    }
 }
 
 /// How to train (the `verispace train` flags).
@@ -201,18 +212,19 @@ pub struct TrainOptions {
     /// Pairs whose normalised RMSEs differ by less than this are near-ties and dropped.
     #[arg(long, default_value_t = 0.01)]
     pub margin: f32,
-    /// What decides each pair: `rmse` (the paper's label) or `outcome` (the steps the
+    /// What decides each pair: `rmse` (the paper's label), `outcome` (the steps the
     /// scripted expert needs to finish the task after the candidate, on a copy of the
-    /// episode; failing is worse than any success; equal counts are decided by the RMSE).
-    /// The outcome costs a simulated completion per candidate.
+    /// episode; failing is worse than any success; equal counts are decided by the RMSE) or
+    /// `cost` (those steps alone: equal counts make no pair). `outcome` and `cost` cost a
+    /// simulated completion per candidate.
     #[arg(long, value_enum, default_value = "rmse")]
     #[serde(default)]
     pub labels: Labels,
-    /// With `--labels outcome`: control steps after each candidate that the base policy's
-    /// greedy action drives before the expert takes over and finishes. The expert recovers at
-    /// once from a gripper closed beside the object, so that early close costs it nothing;
-    /// the policy that will act next in closed loop may not, and these steps charge the
-    /// candidate for what the policy does from where it leaves the robot. Each costs a
+    /// With `--labels outcome` or `cost`: control steps after each candidate that the base
+    /// policy's greedy action drives before the expert takes over and finishes. The expert
+    /// recovers at once from a gripper closed beside the object, so that early close costs it
+    /// nothing; the policy that will act next in closed loop may not, and these steps charge
+    /// the candidate for what the policy does from where it leaves the robot. Each costs a
     /// render and a policy step per candidate. 0 lets the expert finish from the candidate.
     #[arg(long, default_value_t = 0)]
     #[serde(default)]
@@ -278,10 +290,10 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 250)]
     pub checkpoint_every: usize,
     /// Serve the checkpoint that did best on the held-out episodes instead of the last one
-    /// (early stopping): with `--labels outcome` the one whose top-ranked candidate is most
-    /// often among the cheapest, otherwise the one with the highest pair accuracy; a tie goes
-    /// to the earlier checkpoint. The `--out` directory then holds that checkpoint, and its
-    /// subdirectory `last` the last one, which `--resume` continues from.
+    /// (early stopping): with `--labels outcome` or `cost` the one whose top-ranked candidate
+    /// is most often among the cheapest, otherwise the one with the highest pair accuracy; a
+    /// tie goes to the earlier checkpoint. The `--out` directory then holds that checkpoint,
+    /// and its subdirectory `last` the last one, which `--resume` continues from.
     #[arg(long)]
     #[serde(default)]
     pub keep_best: bool,
@@ -361,8 +373,8 @@ pub struct TrainReport {
     pub val_chosen_error: f32,
     pub val_random_error: f32,
     pub val_oracle_error: f32,
-    /// With `--labels outcome`: the training pairs that the costs decide (the rest are
-    /// equal-cost pairs decided by the RMSE), and the share of held-out timesteps whose
+    /// With `--labels outcome` or `cost`: the training pairs that the costs decide (the rest
+    /// are equal-cost pairs decided by the RMSE), and the share of held-out timesteps whose
     /// top-ranked candidate is one of the cheapest, against a random candidate's chance.
     pub train_cost_pairs: Option<usize>,
     pub val_chosen_cheapest: Option<f32>,
@@ -419,8 +431,8 @@ pub struct Example {
     pub candidates: Vec<Action>,
     /// Each candidate's normalised RMSE to the expert's action (its label).
     pub errors: Vec<f32>,
-    /// With `--labels outcome`, each candidate's cost: the steps the expert needs to finish
-    /// the task after it, `None` where it fails.
+    /// With `--labels outcome` or `cost`, each candidate's cost: the steps the expert needs
+    /// to finish the task after it, `None` where it fails.
     pub costs: Option<Vec<Option<usize>>>,
     /// `(winner, loser)` indices into `candidates`.
     pub pairs: Vec<(u32, u32)>,
@@ -509,9 +521,13 @@ pub fn preference_pairs(errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
 }
 
 /// Every pair of candidates whose `costs` differ, the cheaper winning (a failure, `None`,
-/// loses to any success), and of the rest every pair whose `errors` differ by at least
-/// `margin`, the lower error winning, as `(winner, loser)`.
-pub fn outcome_pairs(costs: &[Option<usize>], errors: &[f32], margin: f32) -> Vec<(u32, u32)> {
+/// loses to any success), and, where `errors` are given, of the rest every pair whose errors
+/// differ by at least `margin`, the lower error winning, as `(winner, loser)`.
+pub fn outcome_pairs(
+    costs: &[Option<usize>],
+    errors: Option<&[f32]>,
+    margin: f32,
+) -> Vec<(u32, u32)> {
     let cost = |i: usize| comparable_cost(costs[i]);
     let mut pairs = Vec::new();
     for i in 0..costs.len() {
@@ -519,7 +535,7 @@ pub fn outcome_pairs(costs: &[Option<usize>], errors: &[f32], margin: f32) -> Ve
             let (ci, cj) = (cost(i), cost(j));
             let i_wins = if ci != cj {
                 ci < cj
-            } else if (errors[i] - errors[j]).abs() >= margin {
+            } else if let Some(errors) = errors.filter(|e| (e[i] - e[j]).abs() >= margin) {
                 errors[i] < errors[j]
             } else {
                 continue;
@@ -595,7 +611,7 @@ pub fn build_examples(
                         .iter()
                         .map(|c| normalised_rmse(c, expert, &stats, &options.label_dims))
                         .collect();
-                    let costs = if options.labels == Labels::Outcome {
+                    let costs = if options.labels.costed() {
                         let greedy = |e: &Episode| -> anyhow::Result<Action> {
                             let frame = e.render();
                             let input = policy.input(
@@ -619,9 +635,10 @@ pub fn build_examples(
                     } else {
                         None
                     };
-                    let pairs = match &costs {
-                        Some(costs) => outcome_pairs(costs, &errors, options.margin),
-                        None => preference_pairs(&errors, options.margin),
+                    let pairs = match (&costs, options.labels) {
+                        (Some(costs), Labels::Cost) => outcome_pairs(costs, None, options.margin),
+                        (Some(costs), _) => outcome_pairs(costs, Some(&errors), options.margin),
+                        (None, _) => preference_pairs(&errors, options.margin),
                     };
                     if pairs.is_empty() {
                         return Ok(None);
@@ -846,8 +863,9 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             .map_err(|e| anyhow::anyhow!("--dagger-k: {e}"))?;
     }
     anyhow::ensure!(
-        options.policy_lead == 0 || options.labels == Labels::Outcome,
-        "--policy-lead {} adds policy steps to the outcome labels' completions: set --labels outcome",
+        options.policy_lead == 0 || options.labels.costed(),
+        "--policy-lead {} adds policy steps to the costed labels' completions: \
+         set --labels outcome or cost",
         options.policy_lead
     );
     anyhow::ensure!(
@@ -1118,7 +1136,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val_chosen_error: val.chosen_error,
         val_random_error: val.random_error,
         val_oracle_error: val.oracle_error,
-        train_cost_pairs: (options.labels == Labels::Outcome).then(|| {
+        train_cost_pairs: options.labels.costed().then(|| {
             train_set
                 .iter()
                 .filter_map(|e| e.costs.as_ref().map(|c| (c, &e.pairs)))
@@ -1190,11 +1208,15 @@ mod tests {
         // Candidate 2 fails; 0 and 3 cost the same and their RMSEs are a near-tie.
         let costs = [Some(10), Some(12), None, Some(10)];
         let errors = [0.5, 0.1, 0.0, 0.505];
-        let mut pairs = outcome_pairs(&costs, &errors, 0.01);
+        let mut pairs = outcome_pairs(&costs, Some(&errors), 0.01);
         pairs.sort();
         assert_eq!(pairs, vec![(0, 1), (0, 2), (1, 2), (3, 1), (3, 2)]);
         let errors = [0.5, 0.1, 0.0, 0.7];
-        assert!(outcome_pairs(&costs, &errors, 0.01).contains(&(0, 3)));
+        assert!(outcome_pairs(&costs, Some(&errors), 0.01).contains(&(0, 3)));
+        // Without the RMSE, the equal costs of 0 and 3 make no pair however far apart.
+        let mut pairs = outcome_pairs(&costs, None, 0.01);
+        pairs.sort();
+        assert_eq!(pairs, vec![(0, 1), (0, 2), (1, 2), (3, 1), (3, 2)]);
     }
 
     #[test]

@@ -239,6 +239,38 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
         "{report:?}"
     );
 
+    // With cost labels the same candidates cost the same, and the pairs are the outcome
+    // labels' less those between equal costs: a timestep whose candidates all cost the same
+    // gives no example.
+    options.labels = Labels::Cost;
+    let cost_only = first_carrot_examples(&policy, &options);
+    assert!(!cost_only.is_empty() && cost_only.len() <= examples.len());
+    for e in &cost_only {
+        let step = e.observation.step;
+        let outcome = examples
+            .iter()
+            .find(|o| o.observation.step == step)
+            .expect("a timestep with cost pairs has outcome pairs");
+        assert_eq!(e.costs, outcome.costs, "step {step}");
+        let costs = e.costs.as_ref().unwrap();
+        let decided_by_cost: Vec<_> = outcome
+            .pairs
+            .iter()
+            .copied()
+            .filter(|&(w, l)| costs[w as usize] != costs[l as usize])
+            .collect();
+        assert_eq!(e.pairs, decided_by_cost, "step {step}");
+    }
+    for o in &examples {
+        let costs = o.costs.as_ref().unwrap();
+        let all_equal = costs.iter().all(|c| *c == costs[0]);
+        let kept = cost_only
+            .iter()
+            .any(|e| e.observation.step == o.observation.step);
+        assert_eq!(kept, !all_equal, "step {}: {costs:?}", o.observation.step);
+    }
+    options.labels = Labels::Outcome;
+
     // With the base policy leading the first steps after each candidate, the same candidates
     // (greedy steps draw nothing from the generator) cost what the policy's steps add, and
     // the pairs still follow the costs.

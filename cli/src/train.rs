@@ -1019,7 +1019,6 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     };
     let train_started = Instant::now();
     let mut recent = RunningMeans::<4>::default();
-    let mut val: Option<Validation> = None;
     // The checkpoint in `--out` and its validation, when this run measured it.
     let mut served: Option<(usize, Validation)> = None;
     for step in first_step..options.steps {
@@ -1066,14 +1065,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             right / pairs.max(1) as f32,
         ]);
         let [bt, ce, aux, acc] = recent.mean();
-        let val_accuracy = val.map_or(f32::NAN, |v| v.pair_accuracy);
+        let val_accuracy = checkpoints.last().map_or(f32::NAN, |c| c.val_pair_accuracy);
         train_bar.set_message(format!(
             "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
         ));
         train_bar.inc(1);
         if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
             let v = validate(&model, &val_set)?;
-            val = Some(v);
             let record = CheckpointValidation {
                 step: step + 1,
                 val_pair_accuracy: v.pair_accuracy,

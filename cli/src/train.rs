@@ -44,6 +44,12 @@
 //! outcome labels cost a timestep's candidates in parallel, which draws nothing at random, so
 //! the thread count changes the time, not the result.
 //!
+//! **Plateau restarts.** A run can sit on the Bradley-Terry loss's ln 2 plateau, where every
+//! candidate scores nearly alike, to its last step. With `--plateau-restarts` such a run
+//! (final loss at least `--plateau-loss`) trains again on the same data from fresh weights
+//! and batch order of another seed ([`attempt_seed`]); a run that ends below the threshold is
+//! exactly the run it was without the guard.
+//!
 //! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and
 //! `no-sgar` (no reasoning prompt, no reasoning loss).
@@ -300,6 +306,24 @@ pub struct TrainOptions {
     /// Seed of the fresh weights, the candidate sampling and the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Fresh starts allowed to a run that ends on the Bradley-Terry loss's ln 2 plateau (its
+    /// mean over the last 50 steps at least `--plateau-loss`): such a run scores every
+    /// candidate nearly alike, and the one measured (seed 5 of the served recipe) chose worse
+    /// than one unranked sample. A restart trains again on the same data from fresh weights
+    /// and batch order drawn from another seed ([`attempt_seed`]); the last attempt is served
+    /// whatever its loss. The guard looks only at the end of a run because earlier the runs
+    /// that leave the plateau late and those that never do look alike. 0 never restarts, as
+    /// the checkpoints trained before this option did.
+    #[arg(long, default_value_t = 2)]
+    #[serde(default)]
+    pub plateau_restarts: usize,
+    /// The final Bradley-Terry loss (mean of the last 50 steps) at or above which
+    /// `--plateau-restarts` starts a run again. Of twelve logged runs with costed labels
+    /// (`--labels outcome` and `cost`), the two that never left the plateau ended at 0.679 and
+    /// 0.693 and the other ten at 0.664 or less.
+    #[arg(long, default_value_t = DEFAULT_PLATEAU_LOSS)]
+    #[serde(default = "default_plateau_loss")]
+    pub plateau_loss: f32,
     /// Let the reward head read the candidate's action tokens beside the score position (see
     /// `ModelConfig::reward_reads_action`); without it the head is the paper's.
     #[arg(long)]
@@ -340,6 +364,22 @@ pub struct TrainOptions {
 
 fn one() -> usize {
     1
+}
+
+/// `--plateau-loss`'s default: below ln 2 = 0.693 by more than the 50-step mean's noise on
+/// the plateau, above the losses that runs which left it ended at.
+pub const DEFAULT_PLATEAU_LOSS: f32 = 0.67;
+
+fn default_plateau_loss() -> f32 {
+    DEFAULT_PLATEAU_LOSS
+}
+
+/// The seed of the fresh weights and batch order of `attempt` (0 for the first,
+/// 1.. for `--plateau-restarts`): the first attempt's is `--seed` itself, so that a run the
+/// guard never restarts trains the weights it trained before the guard existed, and the
+/// restarts' are far from every seed a user counts up to.
+pub fn attempt_seed(seed: u64, attempt: usize) -> u64 {
+    seed.wrapping_add((attempt as u64) << 32)
 }
 
 /// The `--dagger-k` of checkpoints trained before it existed (which never read it).
@@ -384,8 +424,14 @@ pub struct TrainReport {
     /// The step of the checkpoint in `--out`, whose held-out figures the `val_` fields are:
     /// the last one, or with `--keep-best` the best one.
     pub served_step: usize,
-    /// Every checkpoint's held-out validation, a resumed run's earlier ones included.
+    /// Every checkpoint's held-out validation, a resumed run's earlier ones included (of the
+    /// served attempt only).
     pub checkpoints: Vec<CheckpointValidation>,
+    /// The served attempt: 0 unless `--plateau-restarts` started the run again.
+    pub attempt: usize,
+    /// The final Bradley-Terry loss of each attempt that ended on the plateau and was
+    /// started again.
+    pub plateaued_bt_losses: Vec<f32>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -393,9 +439,16 @@ struct TrainState {
     /// The last checkpoint's step.
     step: usize,
     options: TrainOptions,
-    /// Every checkpoint's held-out validation so far.
+    /// Every checkpoint's held-out validation so far (of this attempt).
     #[serde(default)]
     checkpoints: Vec<CheckpointValidation>,
+    /// The attempt the checkpoint belongs to (see `--plateau-restarts`); 0 in the states of
+    /// runs trained before restarts existed.
+    #[serde(default)]
+    attempt: usize,
+    /// The final Bradley-Terry losses of the attempts started again.
+    #[serde(default)]
+    plateaued_bt_losses: Vec<f32>,
 }
 
 /// One checkpoint's held-out validation, in the report and the training state.
@@ -878,6 +931,11 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         "--sub-points must be within 1..=8 (points per patch side), got {}",
         options.sub_points
     );
+    anyhow::ensure!(
+        options.plateau_loss.is_finite() && options.plateau_loss > 0.0,
+        "--plateau-loss must be a finite loss above 0, got {}",
+        options.plateau_loss
+    );
     let device = Device::Cpu;
     // One policy samples the candidates and, with `--dagger-share`, drives the replay.
     let replay = Dagger {
@@ -900,12 +958,13 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let dagger = (replay.share > 0.0).then_some(&replay);
     let state_path = options.out.join("train_state.json");
     let last_dir = options.out.join(LAST_CHECKPOINT);
-    let (resume_from, mut checkpoints) = if options.resume && state_path.exists() {
-        let state: TrainState = serde_json::from_str(&std::fs::read_to_string(&state_path)?)
-            .with_context(|| format!("reading {}", state_path.display()))?;
-        (Some(state.step), state.checkpoints)
+    let resumed: Option<TrainState> = if options.resume && state_path.exists() {
+        Some(
+            serde_json::from_str(&std::fs::read_to_string(&state_path)?)
+                .with_context(|| format!("reading {}", state_path.display()))?,
+        )
     } else {
-        (None, Vec::new())
+        None
     };
 
     let started = Instant::now();
@@ -950,27 +1009,44 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     let cfg = model_config(policy, options);
     let stats = policy.config().action_stats.clone();
     let text = policy.text().clone();
-    let (model, mut weights) =
-        checkpoint::init(cfg, text.clone(), stats.clone(), options.seed, &device)?;
-    // Created before a resume loads the checkpoint, so that it is loaded too.
-    let error_head = (options.error_aux > 0.0)
-        .then(|| {
-            candle_nn::linear(
-                model.config().decoder.hidden_size,
-                options.label_dims.len(),
-                verispace_nn::seeded::var_builder(
-                    &weights,
-                    options.seed,
-                    candle_core::DType::F32,
-                    &device,
+    let (mut attempt, mut first_step, mut checkpoints, mut plateaued_bt_losses) = match resumed {
+        Some(state) => (
+            state.attempt,
+            state.step,
+            state.checkpoints,
+            state.plateaued_bt_losses,
+        ),
+        None => (0, 0, Vec::new(), Vec::new()),
+    };
+    let save_state = |state: TrainState| -> anyhow::Result<()> {
+        std::fs::write(&state_path, serde_json::to_string_pretty(&state)? + "\n")?;
+        Ok(())
+    };
+    let train_bar = bar(options.steps, options.progress, "steps");
+    let train_started = Instant::now();
+    // Each pass is one attempt: the first, then one per `--plateau-restarts` restart.
+    let (model, served, recent) = loop {
+        let seed = attempt_seed(options.seed, attempt);
+        let (model, mut weights) =
+            checkpoint::init(cfg.clone(), text.clone(), stats.clone(), seed, &device)?;
+        // Created before a resume loads the checkpoint, so that it is loaded too.
+        let error_head = (options.error_aux > 0.0)
+            .then(|| {
+                candle_nn::linear(
+                    model.config().decoder.hidden_size,
+                    options.label_dims.len(),
+                    verispace_nn::seeded::var_builder(
+                        &weights,
+                        seed,
+                        candle_core::DType::F32,
+                        &device,
+                    )
+                    .pp(TRAIN_ONLY)
+                    .pp("error"),
                 )
-                .pp(TRAIN_ONLY)
-                .pp("error"),
-            )
-        })
-        .transpose()?;
-    match resume_from {
-        Some(_) => {
+            })
+            .transpose()?;
+        if first_step > 0 {
             // A run with `--keep-best` left its last checkpoint beside the best one.
             let dir = if options.keep_best && last_dir.join("model.safetensors").exists() {
                 &last_dir
@@ -980,130 +1056,158 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             weights
                 .load(dir.join("model.safetensors"))
                 .with_context(|| format!("loading {}/model.safetensors", dir.display()))?
+        } else {
+            init_from_policy(&weights, &options.policy, &device)?
         }
-        None => init_from_policy(&weights, &options.policy, &device)?,
-    }
-    let trainable: Vec<candle_core::Var> = {
-        let data = weights.data().lock().expect("not poisoned");
-        let mut names: Vec<&String> = data
-            .keys()
-            .filter(|n| {
-                TRAINED.iter().any(|p| n.starts_with(p))
-                    || n.starts_with(TRAIN_ONLY)
-                    || (options.train_vision && n.starts_with(VISION_TOWER))
-            })
-            .collect();
-        names.sort();
-        names.iter().map(|n| data[*n].clone()).collect()
-    };
-    let mut opt = candle_nn::AdamW::new(
-        trainable,
-        candle_nn::ParamsAdamW {
-            lr: options.lr,
-            weight_decay: options.weight_decay,
-            ..Default::default()
-        },
-    )?;
-    let first_step = resume_from.unwrap_or(0);
-    let mut order = StdRng::seed_from_u64(options.seed.wrapping_add(1 + first_step as u64));
-    let train_bar = bar(options.steps, options.progress, "steps");
-    train_bar.set_position(first_step as u64);
-    let save_state = |step: usize, checkpoints: &[CheckpointValidation]| -> anyhow::Result<()> {
-        let state = TrainState {
-            step,
-            options: options.clone(),
-            checkpoints: checkpoints.to_vec(),
+        let trainable: Vec<candle_core::Var> = {
+            let data = weights.data().lock().expect("not poisoned");
+            let mut names: Vec<&String> = data
+                .keys()
+                .filter(|n| {
+                    TRAINED.iter().any(|p| n.starts_with(p))
+                        || n.starts_with(TRAIN_ONLY)
+                        || (options.train_vision && n.starts_with(VISION_TOWER))
+                })
+                .collect();
+            names.sort();
+            names.iter().map(|n| data[*n].clone()).collect()
         };
-        std::fs::write(&state_path, serde_json::to_string_pretty(&state)? + "\n")?;
-        Ok(())
-    };
-    let train_started = Instant::now();
-    let mut recent = RunningMeans::<4>::default();
-    // The checkpoint in `--out` and its validation, when this run measured it.
-    let mut served: Option<(usize, Validation)> = None;
-    for step in first_step..options.steps {
-        opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
-        let mut losses = Vec::with_capacity(options.batch);
-        let (mut bt_sum, mut ce_sum, mut aux_sum, mut right, mut pairs) =
-            (0.0, 0.0, 0.0, 0.0, 0usize);
-        for _ in 0..options.batch {
-            let e = &train_set[order.random_range(0..train_set.len())];
-            let reasoning = options
-                .variant
-                .reasons()
-                .then(|| e.reasoning(options.reasoning_candidates, &mut order));
-            let out = model.forward_train(&e.observation, &e.candidates, reasoning.as_ref())?;
-            let bt = bradley_terry(&out.scores, &e.pairs)?;
-            let scores: Vec<f32> = out.scores.to_vec1()?;
-            right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
-            pairs += e.pairs.len();
-            bt_sum += bt.to_scalar::<f32>()?;
-            let mut loss = match out.reasoning_loss {
-                Some(ce) => {
-                    ce_sum += ce.to_scalar::<f32>()?;
-                    (bt + (ce * options.lambda)?)?
+        let mut opt = candle_nn::AdamW::new(
+            trainable,
+            candle_nn::ParamsAdamW {
+                lr: options.lr,
+                weight_decay: options.weight_decay,
+                ..Default::default()
+            },
+        )?;
+        let mut order = StdRng::seed_from_u64(seed.wrapping_add(1 + first_step as u64));
+        train_bar.set_position(first_step as u64);
+        let mut recent = RunningMeans::<4>::default();
+        // The checkpoint in `--out` and its validation, when this run measured it.
+        let mut served: Option<(usize, Validation)> = None;
+        for step in first_step..options.steps {
+            opt.set_learning_rate(warmup_lr(options.lr, options.warmup, step));
+            let mut losses = Vec::with_capacity(options.batch);
+            let (mut bt_sum, mut ce_sum, mut aux_sum, mut right, mut pairs) =
+                (0.0, 0.0, 0.0, 0.0, 0usize);
+            for _ in 0..options.batch {
+                let e = &train_set[order.random_range(0..train_set.len())];
+                let reasoning = options
+                    .variant
+                    .reasons()
+                    .then(|| e.reasoning(options.reasoning_candidates, &mut order));
+                let out = model.forward_train(&e.observation, &e.candidates, reasoning.as_ref())?;
+                let bt = bradley_terry(&out.scores, &e.pairs)?;
+                let scores: Vec<f32> = out.scores.to_vec1()?;
+                right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;
+                pairs += e.pairs.len();
+                bt_sum += bt.to_scalar::<f32>()?;
+                let mut loss = match out.reasoning_loss {
+                    Some(ce) => {
+                        ce_sum += ce.to_scalar::<f32>()?;
+                        (bt + (ce * options.lambda)?)?
+                    }
+                    None => bt,
+                };
+                if let Some(head) = &error_head {
+                    let targets = error_targets(e, &stats, &options.label_dims, &device)?;
+                    let mse = (candle_nn::Module::forward(head, &out.action_hidden)? - targets)?
+                        .sqr()?
+                        .mean_all()?;
+                    aux_sum += mse.to_scalar::<f32>()?;
+                    loss = (loss + (mse * options.error_aux)?)?;
                 }
-                None => bt,
-            };
-            if let Some(head) = &error_head {
-                let targets = error_targets(e, &stats, &options.label_dims, &device)?;
-                let mse = (candle_nn::Module::forward(head, &out.action_hidden)? - targets)?
-                    .sqr()?
-                    .mean_all()?;
-                aux_sum += mse.to_scalar::<f32>()?;
-                loss = (loss + (mse * options.error_aux)?)?;
+                losses.push(loss);
             }
-            losses.push(loss);
+            let loss = (Tensor::stack(&losses, 0)?.sum_all()? / options.batch as f64)?;
+            opt.backward_step(&loss)?;
+            let n = options.batch as f32;
+            recent.push([
+                bt_sum / n,
+                ce_sum / n,
+                aux_sum / n,
+                right / pairs.max(1) as f32,
+            ]);
+            let [bt, ce, aux, acc] = recent.mean();
+            let val_accuracy = checkpoints.last().map_or(f32::NAN, |c| c.val_pair_accuracy);
+            train_bar.set_message(format!(
+                "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
+            ));
+            train_bar.inc(1);
+            if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
+                let v = validate(&model, &val_set)?;
+                let record = CheckpointValidation {
+                    step: step + 1,
+                    val_pair_accuracy: v.pair_accuracy,
+                    val_chosen_cheapest: v.chosen_cheapest,
+                };
+                let best_before = CheckpointValidation::best(&checkpoints)
+                    .map_or(f32::NEG_INFINITY, |b| b.merit());
+                checkpoints.push(record);
+                if options.keep_best {
+                    checkpoint::save(&last_dir, &model, &stats, &text, &weights)?;
+                }
+                if !options.keep_best || record.merit() > best_before {
+                    checkpoint::save(&options.out, &model, &stats, &text, &weights)?;
+                    served = Some((step + 1, v));
+                }
+                save_state(TrainState {
+                    step: step + 1,
+                    options: options.clone(),
+                    checkpoints: checkpoints.clone(),
+                    attempt,
+                    plateaued_bt_losses: plateaued_bt_losses.clone(),
+                })?;
+                tracing::info!(
+                    attempt,
+                    step = step + 1,
+                    bt_loss = bt,
+                    reasoning_loss = ce,
+                    error_aux_loss = aux,
+                    pair_accuracy = acc,
+                    val_pair_accuracy = v.pair_accuracy,
+                    val_chosen_error = v.chosen_error,
+                    val_random_error = v.random_error,
+                    val_oracle_error = v.oracle_error,
+                    val_chosen_cheapest = ?v.chosen_cheapest,
+                    val_random_cheapest = ?v.random_cheapest,
+                    "checkpoint"
+                );
+            }
         }
-        let loss = (Tensor::stack(&losses, 0)?.sum_all()? / options.batch as f64)?;
-        opt.backward_step(&loss)?;
-        let n = options.batch as f32;
-        recent.push([
-            bt_sum / n,
-            ce_sum / n,
-            aux_sum / n,
-            right / pairs.max(1) as f32,
-        ]);
-        let [bt, ce, aux, acc] = recent.mean();
-        let val_accuracy = checkpoints.last().map_or(f32::NAN, |c| c.val_pair_accuracy);
-        train_bar.set_message(format!(
-            "bt {bt:.3}  reasoning {ce:.3}  pair acc {acc:.3}  val pair acc {val_accuracy:.3}"
-        ));
-        train_bar.inc(1);
-        if (step + 1) % options.checkpoint_every.max(1) == 0 || step + 1 == options.steps {
-            let v = validate(&model, &val_set)?;
-            let record = CheckpointValidation {
-                step: step + 1,
-                val_pair_accuracy: v.pair_accuracy,
-                val_chosen_cheapest: v.chosen_cheapest,
-            };
-            let best_before =
-                CheckpointValidation::best(&checkpoints).map_or(f32::NEG_INFINITY, |b| b.merit());
-            checkpoints.push(record);
-            if options.keep_best {
-                checkpoint::save(&last_dir, &model, &stats, &text, &weights)?;
+        // Only an attempt that took its last step here is judged: its loss window is this
+        // process's, not empty.
+        let final_bt = recent.mean()[0];
+        let plateaued = first_step < options.steps && final_bt >= options.plateau_loss;
+        if !plateaued || attempt >= options.plateau_restarts {
+            if plateaued {
+                tracing::warn!(
+                    attempt,
+                    bt_loss = final_bt,
+                    "the last attempt ended on the plateau too; serving it"
+                );
             }
-            if !options.keep_best || record.merit() > best_before {
-                checkpoint::save(&options.out, &model, &stats, &text, &weights)?;
-                served = Some((step + 1, v));
-            }
-            save_state(step + 1, &checkpoints)?;
-            tracing::info!(
-                step = step + 1,
-                bt_loss = bt,
-                reasoning_loss = ce,
-                error_aux_loss = aux,
-                pair_accuracy = acc,
-                val_pair_accuracy = v.pair_accuracy,
-                val_chosen_error = v.chosen_error,
-                val_random_error = v.random_error,
-                val_oracle_error = v.oracle_error,
-                val_chosen_cheapest = ?v.chosen_cheapest,
-                val_random_cheapest = ?v.random_cheapest,
-                "checkpoint"
-            );
+            break (model, served, recent);
         }
-    }
+        tracing::warn!(
+            attempt,
+            bt_loss = final_bt,
+            plateau_loss = options.plateau_loss,
+            "the Bradley-Terry loss ended on its ln 2 plateau: starting again from fresh weights"
+        );
+        plateaued_bt_losses.push(final_bt);
+        attempt += 1;
+        first_step = 0;
+        checkpoints.clear();
+        // A resume from here starts the new attempt rather than reloading the plateaued one.
+        save_state(TrainState {
+            step: 0,
+            options: options.clone(),
+            checkpoints: Vec::new(),
+            attempt,
+            plateaued_bt_losses: plateaued_bt_losses.clone(),
+        })?;
+    };
     let (served_step, val) = match served {
         Some(served) => served,
         // The best checkpoint is an earlier run's: validate it again.
@@ -1152,6 +1256,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         train_seconds: train_started.elapsed().as_secs_f64(),
         served_step,
         checkpoints,
+        attempt,
+        plateaued_bt_losses,
     })
 }
 

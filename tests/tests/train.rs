@@ -53,6 +53,8 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         checkpoint_every: 3,
         keep_best: false,
         seed: 0,
+        plateau_restarts: 0,
+        plateau_loss: verispace_cli::train::DEFAULT_PLATEAU_LOSS,
         head_reads_action: true,
         action_point: true,
         sub_points: 2,
@@ -61,6 +63,24 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         train_vision: false,
         resume: false,
         progress: false,
+    }
+}
+
+/// Two steps of the cheapest model (no SGAR, no optional inputs) on fewer candidates, for the
+/// tests that train several runs.
+fn cheap_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOptions {
+    TrainOptions {
+        variant: ModelVariant::NoSgar,
+        stride: 8,
+        candidates: 3,
+        steps: 2,
+        lambda: 0.0,
+        checkpoint_every: 2,
+        action_point: false,
+        sub_points: 1,
+        gripper_state: false,
+        keypoint_tokens: false,
+        ..tiny_options(policy, out)
     }
 }
 
@@ -403,18 +423,8 @@ fn a_training_run_repeats_with_its_seed() {
     // The error head (`--error-aux`, on in `tiny_options`) is drawn fresh too.
     let run = |seed: u64, name: &str| {
         let options = TrainOptions {
-            variant: ModelVariant::NoSgar,
-            stride: 8,
-            candidates: 3,
-            steps: 2,
-            lambda: 0.0,
-            checkpoint_every: 2,
             seed,
-            action_point: false,
-            sub_points: 1,
-            gripper_state: false,
-            keypoint_tokens: false,
-            ..tiny_options(policy_dir.clone(), root.join(name))
+            ..cheap_options(policy_dir.clone(), root.join(name))
         };
         train(&options).unwrap();
         candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
@@ -431,24 +441,82 @@ fn a_training_run_repeats_with_its_seed() {
 }
 
 #[test]
+fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
+    let root = std::env::temp_dir().join(format!("verispace-train-plateau-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let options = |name: &str, plateau_restarts: usize, plateau_loss: f32| TrainOptions {
+        plateau_restarts,
+        plateau_loss,
+        ..cheap_options(policy_dir.clone(), root.join(name))
+    };
+    let weights = |o: &TrainOptions| {
+        candle_core::safetensors::load(o.out.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    let total = |a: &std::collections::HashMap<String, candle_core::Tensor>,
+                 b: &std::collections::HashMap<String, candle_core::Tensor>|
+     -> f32 { a.keys().map(|n| weight_difference(a, b, n)).sum() };
+
+    let plain = options("plain", 0, 1e-6);
+    let plain_report = train(&plain).unwrap();
+    assert_eq!(plain_report.attempt, 0, "no restarts allowed");
+    assert!(plain_report.plateaued_bt_losses.is_empty());
+
+    // A threshold that no loss reaches leaves the run exactly as it was.
+    let unmoved = options("unmoved", 2, 100.0);
+    let report = train(&unmoved).unwrap();
+    assert_eq!(report.attempt, 0);
+    assert_eq!(total(&weights(&plain), &weights(&unmoved)), 0.0);
+
+    // A threshold that every loss reaches restarts it, once.
+    let mut restarted = options("restarted", 1, 1e-6);
+    let report = train(&restarted).unwrap();
+    assert_eq!(report.attempt, 1, "{report:?}");
+    assert_eq!(
+        report.plateaued_bt_losses,
+        [plain_report.train_bt_loss],
+        "the first attempt is the plain run"
+    );
+    assert_eq!(
+        report.checkpoints.len(),
+        1,
+        "the served attempt's checkpoints"
+    );
+    assert!(
+        total(&weights(&plain), &weights(&restarted)) > 0.0,
+        "fresh weights"
+    );
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(restarted.out.join("train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["attempt"], 1);
+    assert_eq!(state["step"], 2);
+
+    // A resume continues the served attempt, and with no restart left serves it.
+    restarted.steps = 3;
+    restarted.resume = true;
+    let resumed = train(&restarted).unwrap();
+    assert_eq!(resumed.attempt, 1);
+    assert_eq!(resumed.plateaued_bt_losses.len(), 1);
+    assert_eq!(state_step(&restarted.out), 3);
+
+    let error = train(&options("nan", 1, f32::NAN)).unwrap_err().to_string();
+    assert!(error.contains("--plateau-loss"), "{error}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
 fn keep_best_serves_the_best_held_out_checkpoint_and_resumes_from_the_last() {
     let root = std::env::temp_dir().join(format!("verispace-train-best-{}", std::process::id()));
     let policy_dir = root.join("policy");
     random_policy_checkpoint(&policy_dir);
     let mut options = TrainOptions {
-        variant: ModelVariant::NoSgar,
-        stride: 8,
-        candidates: 3,
         steps: 4,
         lr: 1e-2,
-        lambda: 0.0,
         checkpoint_every: 1,
         keep_best: true,
-        action_point: false,
-        sub_points: 1,
-        gripper_state: false,
-        keypoint_tokens: false,
-        ..tiny_options(policy_dir.clone(), root.join("best"))
+        ..cheap_options(policy_dir.clone(), root.join("best"))
     };
     let last = options.out.join(verispace_cli::train::LAST_CHECKPOINT);
     let load =

@@ -310,7 +310,7 @@ pub struct TrainOptions {
     /// mean over the last 50 steps at least `--plateau-loss`): such a run scores every
     /// candidate nearly alike, and the one measured (seed 5 of the served recipe) chose worse
     /// than one unranked sample. A restart trains again on the same data from fresh weights
-    /// and batch order drawn from another seed ([`attempt_seed`]); the last attempt is served
+    /// and batch order drawn from another seed (`attempt_seed`); the last attempt is served
     /// whatever its loss. The guard looks only at the end of a run because earlier the runs
     /// that leave the plateau late and those that never do look alike. 0 never restarts, as
     /// the checkpoints trained before this option did.

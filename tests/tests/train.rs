@@ -433,7 +433,7 @@ fn a_training_run_repeats_with_its_seed() {
     let names: Vec<&String> = first.keys().collect();
     assert_eq!(names.len(), again.len());
     let total = |b: &std::collections::HashMap<String, candle_core::Tensor>| -> f32 {
-        names.iter().map(|n| weight_difference(&first, b, n)).sum()
+        total_weight_difference(&first, b)
     };
     assert_eq!(total(&again), 0.0, "the same seed trains the same weights");
     assert!(total(&other) > 0.0, "another seed trains other weights");
@@ -453,9 +453,6 @@ fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
     let weights = |o: &TrainOptions| {
         candle_core::safetensors::load(o.out.join("model.safetensors"), &Device::Cpu).unwrap()
     };
-    let total = |a: &std::collections::HashMap<String, candle_core::Tensor>,
-                 b: &std::collections::HashMap<String, candle_core::Tensor>|
-     -> f32 { a.keys().map(|n| weight_difference(a, b, n)).sum() };
 
     let plain = options("plain", 0, 1e-6);
     let plain_report = train(&plain).unwrap();
@@ -466,7 +463,10 @@ fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
     let unmoved = options("unmoved", 2, 100.0);
     let report = train(&unmoved).unwrap();
     assert_eq!(report.attempt, 0);
-    assert_eq!(total(&weights(&plain), &weights(&unmoved)), 0.0);
+    assert_eq!(
+        total_weight_difference(&weights(&plain), &weights(&unmoved)),
+        0.0
+    );
 
     // A threshold that every loss reaches restarts it, once.
     let mut restarted = options("restarted", 1, 1e-6);
@@ -483,7 +483,7 @@ fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
         "the served attempt's checkpoints"
     );
     assert!(
-        total(&weights(&plain), &weights(&restarted)) > 0.0,
+        total_weight_difference(&weights(&plain), &weights(&restarted)) > 0.0,
         "fresh weights"
     );
     let state: serde_json::Value = serde_json::from_str(
@@ -595,6 +595,14 @@ fn keep_best_serves_the_best_held_out_checkpoint_and_resumes_from_the_last() {
         "{resumed:?}"
     );
     std::fs::remove_dir_all(&root).ok();
+}
+
+/// The summed absolute difference of every weight of `a` from the same weight in `b`.
+fn total_weight_difference(
+    a: &std::collections::HashMap<String, candle_core::Tensor>,
+    b: &std::collections::HashMap<String, candle_core::Tensor>,
+) -> f32 {
+    a.keys().map(|n| weight_difference(a, b, n)).sum()
 }
 
 /// The summed absolute difference of the weight `name` in two checkpoints.

@@ -20,7 +20,8 @@
 //! `--dagger-k` samples, so they cover the states that verifier drives into.
 //! With `--augment` the candidates are RoboMonkey's Gaussian augmentation of a few samples,
 //! as the sampler's `augmentation` builds them, so the verifier learns to rank what it will be
-//! given when the fabric serves it so.
+//! given when the fabric serves it so. With `--data-cache` the data is stored and read back by
+//! later runs with the same data options ([`data_cache`]).
 //!
 //! **Model.** The tiny configuration starts from the base policy's weights (its vision tower,
 //! projector and decoder, as the paper's verifier starts from LLaVA), so the verifier takes the
@@ -54,6 +55,8 @@
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and
 //! `no-sgar` (no reasoning prompt, no reasoning loss).
 
+pub mod data_cache;
+
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -79,6 +82,7 @@ use verispace_verifier::model::verispace::{ModelConfig, VeriSpace, TRAINED};
 
 use crate::collect::{run_expert, Chooser, Dagger};
 use crate::progress::{bar, warmup_lr, RunningMeans};
+use data_cache::{DataKey, PreferenceData};
 
 /// Seed of each task's first validation episode: far from the training seeds, which count up
 /// from 0 like `verispace collect`'s.
@@ -353,6 +357,14 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default)]
     pub train_vision: bool,
+    /// A directory that keeps the preference data: the first run that names it builds the
+    /// data and stores it there, and later runs with the same data options (the base policy,
+    /// the tasks, episodes, stride, candidates, labels, replay options and `--seed`) read it
+    /// back instead of building it again, whatever their variant, model or optimiser options.
+    /// A run whose data options differ from the stored ones is refused and told which.
+    #[arg(long)]
+    #[serde(default)]
+    pub data_cache: Option<PathBuf>,
     /// Continue from the checkpoint in `--out`.
     #[arg(long)]
     pub resume: bool,
@@ -419,7 +431,10 @@ pub struct TrainReport {
     pub train_cost_pairs: Option<usize>,
     pub val_chosen_cheapest: Option<f32>,
     pub val_random_cheapest: Option<f32>,
+    /// Seconds spent building the preference data, or reading it from `--data-cache`.
     pub data_seconds: f64,
+    /// Whether the data was read from `--data-cache` rather than built.
+    pub data_from_cache: bool,
     pub train_seconds: f64,
     /// The step of the checkpoint in `--out`, whose held-out figures the `val_` fields are:
     /// the last one, or with `--keep-best` the best one.
@@ -479,6 +494,7 @@ impl CheckpointValidation {
 pub const LAST_CHECKPOINT: &str = "last";
 
 /// One timestep: the observation, the candidates, their preferences and annotations.
+#[derive(Serialize, Deserialize)]
 pub struct Example {
     pub observation: Observation,
     pub candidates: Vec<Action>,
@@ -735,6 +751,40 @@ pub fn build_examples(
     Ok((examples, tied))
 }
 
+/// Builds the training and held-out examples that `options` describe.
+fn build_data(
+    policy: &BasePolicy,
+    dagger: Option<&Dagger>,
+    options: &TrainOptions,
+) -> anyhow::Result<PreferenceData> {
+    let episodes = options.tasks.len() * (options.episodes + options.val_episodes);
+    let data_bar = bar(episodes, options.progress, "demonstrations");
+    data_bar.set_message("sampling candidates");
+    let mut rng = StdRng::seed_from_u64(options.seed);
+    let (mut train, mut val, mut tied) = (Vec::new(), Vec::new(), 0);
+    for &task in &options.tasks {
+        let (e, t) = build_examples(
+            policy,
+            dagger,
+            options,
+            task,
+            0..options.episodes as u64,
+            &mut rng,
+            &data_bar,
+        )?;
+        train.extend(e);
+        tied += t;
+        let val_seeds = VAL_FIRST_SEED..VAL_FIRST_SEED + options.val_episodes as u64;
+        let (e, t) = build_examples(
+            policy, dagger, options, task, val_seeds, &mut rng, &data_bar,
+        )?;
+        val.extend(e);
+        tied += t;
+    }
+    data_bar.finish_and_clear();
+    Ok(PreferenceData { train, val, tied })
+}
+
 /// The full model's configuration shaped like `policy`: its vision tower and decoder (with
 /// the tiny configuration's LoRA), the scene encoder in their widths, the options' head and
 /// action point, and the variant applied.
@@ -968,31 +1018,28 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
     };
 
     let started = Instant::now();
-    let episodes = options.tasks.len() * (options.episodes + options.val_episodes);
-    let data_bar = bar(episodes, options.progress, "demonstrations");
-    data_bar.set_message("sampling candidates");
-    let mut rng = StdRng::seed_from_u64(options.seed);
-    let (mut train_set, mut val_set, mut tied) = (Vec::new(), Vec::new(), 0);
-    for &task in &options.tasks {
-        let (e, t) = build_examples(
-            policy,
-            dagger,
-            options,
-            task,
-            0..options.episodes as u64,
-            &mut rng,
-            &data_bar,
-        )?;
-        train_set.extend(e);
-        tied += t;
-        let val_seeds = VAL_FIRST_SEED..VAL_FIRST_SEED + options.val_episodes as u64;
-        let (e, t) = build_examples(
-            policy, dagger, options, task, val_seeds, &mut rng, &data_bar,
-        )?;
-        val_set.extend(e);
-        tied += t;
-    }
-    data_bar.finish_and_clear();
+    let (data, data_from_cache) = match &options.data_cache {
+        Some(dir) => {
+            let key = DataKey::new(options)?;
+            match data_cache::load(dir, &key)? {
+                Some(data) => {
+                    tracing::info!(cache = %dir.display(), "preference data read from the cache");
+                    (data, true)
+                }
+                None => {
+                    let data = build_data(policy, dagger, options)?;
+                    data_cache::store(dir, &key, &data)?;
+                    (data, false)
+                }
+            }
+        }
+        None => (build_data(policy, dagger, options)?, false),
+    };
+    let PreferenceData {
+        train: train_set,
+        val: val_set,
+        tied,
+    } = data;
     anyhow::ensure!(
         !train_set.is_empty(),
         "no training pairs: every timestep was a near-tie"
@@ -1003,7 +1050,8 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val = val_set.len(),
         tied,
         seconds = data_seconds,
-        "preference data built"
+        cached = data_from_cache,
+        "preference data ready"
     );
 
     let cfg = model_config(policy, options);
@@ -1253,6 +1301,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         val_chosen_cheapest: val.chosen_cheapest,
         val_random_cheapest: val.random_cheapest,
         data_seconds,
+        data_from_cache,
         train_seconds: train_started.elapsed().as_secs_f64(),
         served_step,
         checkpoints,

@@ -2,12 +2,14 @@
 //! pairs are built, the verifier starts from the policy's weights, checkpoints load and
 //! score, `--resume` continues, the ablation flag changes the trained model, and the replay
 //! can be driven by the policy or by a trained verifier choosing among its samples; a second
-//! run with the same seed trains the same weights.
+//! run with the same seed trains the same weights, and `--data-cache` gives later runs the
+//! same data.
 
 use candle_core::Device;
 use verispace_cli::collect::{demonstrate, Chooser, Dagger};
 use verispace_cli::train::{
-    build_examples, train, CheckpointValidation, Example, Labels, ModelVariant, TrainOptions,
+    build_examples, data_cache, train, CheckpointValidation, Example, Labels, ModelVariant,
+    TrainOptions,
 };
 use verispace_sim::{EnvConfig, Task};
 use verispace_tests::fixtures::random_policy_checkpoint;
@@ -61,6 +63,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         gripper_state: true,
         keypoint_tokens: true,
         train_vision: false,
+        data_cache: None,
         resume: false,
         progress: false,
     }
@@ -437,6 +440,70 @@ fn a_training_run_repeats_with_its_seed() {
     };
     assert_eq!(total(&again), 0.0, "the same seed trains the same weights");
     assert!(total(&other) > 0.0, "another seed trains other weights");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn the_data_cache_gives_later_runs_the_same_data_and_refuses_other_data_options() {
+    let root = std::env::temp_dir().join(format!("verispace-train-cache-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let cache = root.join("cache");
+    let cached = |name: &str| TrainOptions {
+        data_cache: Some(cache.clone()),
+        ..cheap_options(policy_dir.clone(), root.join(name))
+    };
+    let weights = |o: &TrainOptions| {
+        candle_core::safetensors::load(o.out.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+
+    let plain = cheap_options(policy_dir.clone(), root.join("plain"));
+    let plain_report = train(&plain).unwrap();
+    assert!(!plain_report.data_from_cache);
+
+    // The first run builds and stores the data, and trains what it would have without it.
+    let first = cached("first");
+    let report = train(&first).unwrap();
+    assert!(!report.data_from_cache, "nothing stored yet");
+    assert!(cache.join(data_cache::KEY_FILE).exists());
+    assert!(cache.join(data_cache::EXAMPLES_FILE).exists());
+    assert_eq!(
+        total_weight_difference(&weights(&plain), &weights(&first)),
+        0.0
+    );
+
+    // A later run reads it back and trains the same weights from it.
+    let again = cached("again");
+    let report = train(&again).unwrap();
+    assert!(report.data_from_cache);
+    assert_eq!(report.train_pairs, plain_report.train_pairs);
+    assert_eq!(report.val_pairs, plain_report.val_pairs);
+    assert_eq!(
+        total_weight_difference(&weights(&plain), &weights(&again)),
+        0.0
+    );
+
+    // Another variant, and other optimiser options, train on the same data.
+    let rgb = TrainOptions {
+        variant: ModelVariant::NoDepth,
+        lr: 5e-4,
+        ..cached("rgb")
+    };
+    let report = train(&rgb).unwrap();
+    assert!(report.data_from_cache);
+    assert_eq!(report.train_pairs, plain_report.train_pairs);
+
+    // Other data options are refused, with the fields that differ.
+    let error = train(&TrainOptions {
+        seed: 1,
+        candidates: 4,
+        ..cached("other")
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(error.contains("candidates: 3 there, 4 here"), "{error}");
+    assert!(error.contains("seed: 0 there, 1 here"), "{error}");
+    assert!(!root.join("other").join("model.safetensors").exists());
     std::fs::remove_dir_all(&root).ok();
 }
 

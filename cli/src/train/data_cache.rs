@@ -8,7 +8,7 @@
 //! bincode. A run whose key differs from the stored one is refused with the fields that
 //! differ, rather than trained on data other than its options describe.
 
-use std::io::{BufReader, BufWriter, Read, Write};
+use std::io::{BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -107,8 +107,8 @@ impl DataKey {
     }
 }
 
-/// SHA-256 over the files of a checkpoint that decide what it does, in a fixed order; absent
-/// files are skipped (a verifier checkpoint keeps its tokenizer beside its config too).
+/// SHA-256 over the files of a checkpoint that decide what it does, in a fixed order. Base
+/// policies and verifiers both keep these three; a file that is absent is left out.
 fn checkpoint_digest(dir: &Path) -> anyhow::Result<String> {
     let mut hasher = Sha256::new();
     for name in ["config.json", "tokenizer.json", "model.safetensors"] {
@@ -116,18 +116,11 @@ fn checkpoint_digest(dir: &Path) -> anyhow::Result<String> {
         if !path.exists() {
             continue;
         }
-        let mut file = BufReader::new(
-            std::fs::File::open(&path).with_context(|| format!("reading {}", path.display()))?,
-        );
         hasher.update(name.as_bytes());
-        let mut buffer = vec![0u8; 1 << 16];
-        loop {
-            let read = file.read(&mut buffer)?;
-            if read == 0 {
-                break;
-            }
-            hasher.update(&buffer[..read]);
-        }
+        let mut file =
+            std::fs::File::open(&path).with_context(|| format!("reading {}", path.display()))?;
+        std::io::copy(&mut file, &mut hasher)
+            .with_context(|| format!("reading {}", path.display()))?;
     }
     Ok(hex::encode(hasher.finalize()))
 }
@@ -174,24 +167,28 @@ pub fn load(dir: &Path, key: &DataKey) -> anyhow::Result<Option<PreferenceData>>
 /// incomplete examples and the next run builds the data again.
 pub fn store(dir: &Path, key: &DataKey, data: &PreferenceData) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-    let write =
-        |name: &str, contents: &dyn Fn(&mut BufWriter<std::fs::File>) -> anyhow::Result<()>| {
-            let path = dir.join(name);
-            let partial = PathBuf::from(format!("{}.partial", path.display()));
-            let mut out = BufWriter::new(
-                std::fs::File::create(&partial)
-                    .with_context(|| format!("writing {}", partial.display()))?,
-            );
-            contents(&mut out)?;
-            out.flush()?;
-            std::fs::rename(&partial, &path)
-                .with_context(|| format!("renaming {} into place", partial.display()))
-        };
-    write(EXAMPLES_FILE, &|out| {
+    write_into_place(&dir.join(EXAMPLES_FILE), |out| {
         Ok(bincode::serialize_into(out, data)?)
     })?;
-    write(KEY_FILE, &|out| {
+    write_into_place(&dir.join(KEY_FILE), |out| {
         serde_json::to_writer_pretty(&mut *out, key)?;
         Ok(out.write_all(b"\n")?)
     })
+}
+
+/// Writes `path` through `contents` into a temporary file beside it, then renames it into
+/// place, so that `path` is either absent or complete.
+fn write_into_place(
+    path: &Path,
+    contents: impl FnOnce(&mut BufWriter<std::fs::File>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let partial = PathBuf::from(format!("{}.partial", path.display()));
+    let mut out = BufWriter::new(
+        std::fs::File::create(&partial)
+            .with_context(|| format!("writing {}", partial.display()))?,
+    );
+    contents(&mut out)?;
+    out.flush()?;
+    std::fs::rename(&partial, path)
+        .with_context(|| format!("renaming {} into place", partial.display()))
 }

@@ -46,10 +46,11 @@
 //! the thread count changes the time, not the result.
 //!
 //! **Plateau restarts.** A run can sit on the Bradley-Terry loss's ln 2 plateau, where every
-//! candidate scores nearly alike, to its last step. With `--plateau-restarts` such a run
-//! (final loss at least `--plateau-loss`) trains again on the same data from fresh weights
-//! and batch order of another seed ([`attempt_seed`]); a run that ends below the threshold is
-//! exactly the run it was without the guard.
+//! candidate scores nearly alike, to its last step. With `--plateau-restarts` such a run (its
+//! loss at least `--plateau-loss` at every checkpoint, [`never_left_the_plateau`]) trains
+//! again on the same data from fresh weights and batch order of another seed
+//! ([`attempt_seed`]); a run that went below the threshold at any checkpoint is exactly the
+//! run it was without the guard.
 //!
 //! **Variants** (`--variant`) are the paper's ablations, trained by the same command:
 //! `no-depth` (RGB only: the RoboMonkey-style verifier), `no-d3se`, `fps`, `voxel` and
@@ -310,21 +311,24 @@ pub struct TrainOptions {
     /// Seed of the fresh weights, the candidate sampling and the batch order.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Fresh starts allowed to a run that ends on the Bradley-Terry loss's ln 2 plateau (its
-    /// mean over the last 50 steps at least `--plateau-loss`): such a run scores every
-    /// candidate nearly alike, and the one measured (seed 5 of the served recipe) chose worse
-    /// than one unranked sample. A restart trains again on the same data from fresh weights
-    /// and batch order drawn from another seed (`attempt_seed`); the last attempt is served
-    /// whatever its loss. The guard looks only at the end of a run because earlier the runs
-    /// that leave the plateau late and those that never do look alike. 0 never restarts, as
-    /// the checkpoints trained before this option did.
+    /// Fresh starts allowed to a run that never left the Bradley-Terry loss's ln 2 plateau
+    /// (its mean over the 50 steps before each checkpoint at least `--plateau-loss` at every
+    /// checkpoint): such a run scores every candidate nearly alike, and the one measured (seed
+    /// 5 of the served recipe) chose worse than one unranked sample. A restart trains again on
+    /// the same data from fresh weights and batch order drawn from another seed
+    /// (`attempt_seed`); the last attempt is served whatever its loss. The guard judges a run
+    /// only when it ends because earlier the runs that leave the plateau late and those that
+    /// never do look alike, and it reads every checkpoint, not only the last, because with
+    /// `--head-reads-action` the 50-step mean wanders above the threshold and back in runs
+    /// that left the plateau early. 0 never restarts, as the checkpoints trained before this
+    /// option did.
     #[arg(long, default_value_t = 2)]
     #[serde(default)]
     pub plateau_restarts: usize,
-    /// The final Bradley-Terry loss (mean of the last 50 steps) at or above which
-    /// `--plateau-restarts` starts a run again. Of twelve logged runs with costed labels
-    /// (`--labels outcome` and `cost`), the two that never left the plateau ended at 0.679 and
-    /// 0.693 and the other ten at 0.664 or less.
+    /// The Bradley-Terry loss (mean of the 50 steps before a checkpoint) at or above which a
+    /// checkpoint counts as on the plateau for `--plateau-restarts`. Of twelve logged runs
+    /// with costed labels (`--labels outcome` and `cost`), the two that never left the plateau
+    /// ended at 0.679 and 0.693 and the other ten at 0.664 or less.
     #[arg(long, default_value_t = DEFAULT_PLATEAU_LOSS)]
     #[serde(default = "default_plateau_loss")]
     pub plateau_loss: f32,
@@ -444,7 +448,7 @@ pub struct TrainReport {
     pub checkpoints: Vec<CheckpointValidation>,
     /// The served attempt: 0 unless `--plateau-restarts` started the run again.
     pub attempt: usize,
-    /// The final Bradley-Terry loss of each attempt that ended on the plateau and was
+    /// The final Bradley-Terry loss of each attempt that never left the plateau and was
     /// started again.
     pub plateaued_bt_losses: Vec<f32>,
 }
@@ -472,6 +476,21 @@ pub struct CheckpointValidation {
     pub step: usize,
     pub val_pair_accuracy: f32,
     pub val_chosen_cheapest: Option<f32>,
+    /// The Bradley-Terry loss's mean over the 50 training steps before the checkpoint; none
+    /// in the states of runs trained before it was kept.
+    #[serde(default)]
+    pub train_bt_loss: Option<f32>,
+}
+
+/// Whether an attempt with these checkpoints stayed on the ln 2 plateau for
+/// `--plateau-restarts`: its loss at or above `plateau_loss` at every checkpoint whose loss is
+/// known. One checkpoint below it is enough to count as having left, because a run that left
+/// the plateau can wander back above the threshold in the 50 steps before a later checkpoint.
+pub fn never_left_the_plateau(checkpoints: &[CheckpointValidation], plateau_loss: f32) -> bool {
+    checkpoints
+        .iter()
+        .filter_map(|c| c.train_bt_loss)
+        .all(|loss| loss >= plateau_loss)
 }
 
 impl CheckpointValidation {
@@ -1188,6 +1207,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                     step: step + 1,
                     val_pair_accuracy: v.pair_accuracy,
                     val_chosen_cheapest: v.chosen_cheapest,
+                    train_bt_loss: Some(bt),
                 };
                 let best_before = CheckpointValidation::best(&checkpoints)
                     .map_or(f32::NEG_INFINITY, |b| b.merit());
@@ -1223,16 +1243,17 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                 );
             }
         }
-        // Only an attempt that took its last step here is judged: its loss window is this
-        // process's, not empty.
+        // Only an attempt that took its last step here is judged: its last checkpoint's loss
+        // window is this process's, not empty.
         let final_bt = recent.mean()[0];
-        let plateaued = first_step < options.steps && final_bt >= options.plateau_loss;
+        let plateaued = first_step < options.steps
+            && never_left_the_plateau(&checkpoints, options.plateau_loss);
         if !plateaued || attempt >= options.plateau_restarts {
             if plateaued {
                 tracing::warn!(
                     attempt,
                     bt_loss = final_bt,
-                    "the last attempt ended on the plateau too; serving it"
+                    "the last attempt never left the plateau either; serving it"
                 );
             }
             break (model, served, recent);
@@ -1241,7 +1262,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             attempt,
             bt_loss = final_bt,
             plateau_loss = options.plateau_loss,
-            "the Bradley-Terry loss ended on its ln 2 plateau: starting again from fresh weights"
+            "the Bradley-Terry loss never left its ln 2 plateau: starting again from fresh weights"
         );
         plateaued_bt_losses.push(final_bt);
         attempt += 1;
@@ -1396,5 +1417,32 @@ mod tests {
             assert_ne!(cfg, base, "{}", v.slug());
         }
         assert!(!ModelVariant::NoSgar.reasons() && ModelVariant::NoDepth.reasons());
+    }
+
+    #[test]
+    fn one_checkpoint_below_the_threshold_counts_as_having_left_the_plateau() {
+        let at = |losses: &[Option<f32>]| -> Vec<CheckpointValidation> {
+            losses
+                .iter()
+                .enumerate()
+                .map(|(i, &train_bt_loss)| CheckpointValidation {
+                    step: 250 * (i + 1),
+                    val_pair_accuracy: 0.5,
+                    val_chosen_cheapest: None,
+                    train_bt_loss,
+                })
+                .collect()
+        };
+        // Seed 7's first attempt with the head that reads the action: it left the plateau
+        // by step 500 and its last 50-step mean was above the threshold again.
+        let wandered = at(&[0.686, 0.648, 0.659, 0.681, 0.654, 0.675].map(Some));
+        assert!(!never_left_the_plateau(&wandered, DEFAULT_PLATEAU_LOSS));
+        // Seed 7's first attempt with the paper's head, on the plateau to the end.
+        let stayed = at(&[0.693, 0.690, 0.693, 0.692, 0.692, 0.682].map(Some));
+        assert!(never_left_the_plateau(&stayed, DEFAULT_PLATEAU_LOSS));
+        // Checkpoints from before the loss was kept are not read.
+        let resumed = at(&[None, None, Some(0.688)]);
+        assert!(never_left_the_plateau(&resumed, DEFAULT_PLATEAU_LOSS));
+        assert!(!never_left_the_plateau(&resumed, 0.69));
     }
 }

@@ -508,7 +508,7 @@ fn the_data_cache_gives_later_runs_the_same_data_and_refuses_other_data_options(
 }
 
 #[test]
-fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
+fn a_run_that_never_leaves_the_plateau_starts_again_from_fresh_weights() {
     let root = std::env::temp_dir().join(format!("verispace-train-plateau-{}", std::process::id()));
     let policy_dir = root.join("policy");
     random_policy_checkpoint(&policy_dir);
@@ -548,6 +548,11 @@ fn a_run_that_ends_on_the_plateau_starts_again_from_fresh_weights() {
         report.checkpoints.len(),
         1,
         "the served attempt's checkpoints"
+    );
+    assert_eq!(
+        report.checkpoints[0].train_bt_loss,
+        Some(report.train_bt_loss),
+        "the guard reads each checkpoint's loss window, the last one's is the run's"
     );
     assert!(
         total_weight_difference(&weights(&plain), &weights(&restarted)) > 0.0,

@@ -328,7 +328,8 @@ pub struct TrainOptions {
     /// The Bradley-Terry loss (mean of the 50 steps before a checkpoint) at or above which a
     /// checkpoint counts as on the plateau for `--plateau-restarts`. Of twelve logged runs
     /// with costed labels (`--labels outcome` and `cost`), the two that never left the plateau
-    /// ended at 0.679 and 0.693 and the other ten at 0.664 or less.
+    /// stayed at 0.679 and 0.693 or above at every checkpoint and the other ten fell to 0.664
+    /// or less.
     #[arg(long, default_value_t = DEFAULT_PLATEAU_LOSS)]
     #[serde(default = "default_plateau_loss")]
     pub plateau_loss: f32,

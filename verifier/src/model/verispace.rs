@@ -1017,18 +1017,17 @@ pub(crate) mod tests {
             );
             names.iter().map(|n| data[*n].clone()).collect()
         };
-        let mut opt = candle_nn::AdamW::new(
-            trainable.clone(),
-            candle_nn::ParamsAdamW {
-                lr: 1e-3,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+        // One plain gradient-descent step, not the trainer's AdamW: Adam's first step moves
+        // every parameter by about the learning rate whatever its gradient, which from an
+        // unlucky random initialisation (about one in two hundred) raises the loss. A small
+        // enough step along the negative gradient lowers it whenever the gradient is right;
+        // over 150 random initialisations this one lowered it by 2e-5 at the least.
         let l0 = loss();
-        // LoRA's B starts at zero, so A's first gradient is zero by construction: step once.
-        opt.backward_step(&l0).unwrap();
+        let mut sgd = candle_nn::SGD::new(trainable.clone(), 1e-2).unwrap();
+        sgd.backward_step(&l0).unwrap();
         let l1 = loss();
+        // LoRA's B starts at zero, so A's first gradient is zero by construction: after the
+        // step every trainable part must have one.
         let grads = l1.backward().unwrap();
         let data = vm.data().lock().unwrap();
         for (name, var) in data.iter().filter(|(_, v)| {

@@ -197,7 +197,7 @@ pub fn run_expert(
                             .sample(&input, chooser.k, dagger.temperature, &mut rng)?;
                     let observation = episode.observation("dagger", &frame, 0);
                     crate::eval::verifier_choice(
-                        &chooser.verifier,
+                        &[&chooser.verifier],
                         Selection::Argmax,
                         &observation,
                         &candidates,

@@ -12,7 +12,9 @@
 //! Verifier checkpoints live in `--models`: `verispace` for the full model and
 //! `verispace-<variant>` for each ablation (`no-depth` is also the RoboMonkey-style verifier:
 //! the same architecture and training without depth), as `verispace train --variant` writes
-//! them. A table whose checkpoint is missing is an error that names it.
+//! them. A table whose checkpoint is missing is an error that names it. With `--ensemble`,
+//! each verifier method scores with its checkpoint from `--models` and the same-named one from
+//! every further directory, and chooses by the mean of their scores.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -91,6 +93,14 @@ pub struct EvalOptions {
     /// policy (`models/policy`).
     #[arg(long, default_value = SERVED_VERIFIERS)]
     pub models: PathBuf,
+    /// Further directories laid out like `--models`, comma-separated: each verifier method
+    /// then scores its candidates with its checkpoint from `--models` and the same-named one
+    /// from each of these, and chooses by the mean of their scores. The scores are
+    /// Bradley-Terry logits, so their mean is the log of the members' geometric-mean odds, and
+    /// it ranks the candidates the same whichever replicas score which of them. Cells of an
+    /// ensemble carry `+ensemble-N` (N members in all) in their method name.
+    #[arg(long, value_delimiter = ',')]
+    pub ensemble: Vec<PathBuf>,
     /// Candidate sampling temperature of the verifier methods. Cells at a temperature other
     /// than 1 carry it in their method name (`+temperature-0.5`).
     #[arg(long, default_value_t = 1.0)]
@@ -128,7 +138,8 @@ pub struct EvalOptions {
     /// whose method, task, variant, k and episode count match one of them is taken from it
     /// instead of being run again, and shows in the tables, the JSON and the plot as measured
     /// there. The files must come from the same checkpoints, which the cells do not record
-    /// (their method names carry the temperature, the augmentation and the selection rule);
+    /// (their method names carry the temperature, the augmentation, the selection rule and the
+    /// ensemble's size);
     /// with the seeds and sampling streams fixed, running such a cell again would run the
     /// same episodes.
     #[arg(long, value_delimiter = ',')]
@@ -146,8 +157,9 @@ fn default_workers() -> usize {
 /// One measured cell.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
-    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`, with `+augmented-N` and
-    /// the selection rule appended where the run had them (see [`Method::name`]).
+    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`, with the temperature,
+    /// `+augmented-N`, the selection rule and `+ensemble-N` appended where the run had them
+    /// (see [`Method::name`]).
     pub method: String,
     pub task: String,
     /// The simulator variant (`nominal` outside the out-of-distribution table).
@@ -174,22 +186,25 @@ pub enum Method {
         selection: Selection,
         /// Initial samples of the Gaussian augmentation; 0 when the `k` are all sampled.
         augment: usize,
+        /// Checkpoints whose scores are averaged: 1, or 1 plus the `--ensemble` directories.
+        members: usize,
     },
 }
 
 impl Method {
-    /// The name cells and tables carry: the verifier's, with the temperature, the augmentation
-    /// and the selection rule appended when they are not the default
-    /// (`verispace+temperature-0.5+augmented-5+gripper-majority`).
+    /// The name cells and tables carry: the verifier's, with the temperature, the augmentation,
+    /// the selection rule and the ensemble appended when they are not the default
+    /// (`verispace+temperature-0.5+augmented-5+gripper-majority+ensemble-2`).
     pub fn name(self) -> String {
-        let (variant, temperature, selection, augment) = match self {
+        let (variant, temperature, selection, augment, members) = match self {
             Method::Base => return "base".into(),
             Method::Verifier {
                 variant,
                 temperature,
                 selection,
                 augment,
-            } => (variant, temperature, selection, augment),
+                members,
+            } => (variant, temperature, selection, augment, members),
         };
         let mut name = match variant {
             ModelVariant::Verispace => "verispace".into(),
@@ -204,6 +219,9 @@ impl Method {
         }
         if selection != Selection::Argmax {
             name += &format!("+{selection}");
+        }
+        if members > 1 {
+            name += &format!("+ensemble-{members}");
         }
         name
     }
@@ -239,6 +257,16 @@ impl Method {
             }
         }
     }
+
+    /// The checkpoint directories whose scores a verifier method averages: its checkpoint
+    /// under `models`, then the same-named one under each of `ensemble`. None for the base
+    /// policy.
+    pub fn checkpoints(self, models: &Path, ensemble: &[PathBuf]) -> Vec<PathBuf> {
+        std::iter::once(models)
+            .chain(ensemble.iter().map(PathBuf::as_path))
+            .filter_map(|dir| self.checkpoint(dir))
+            .collect()
+    }
 }
 
 /// The 95 % Wilson score interval of `successes` out of `n`.
@@ -259,11 +287,12 @@ pub struct EpisodeResult {
     pub step_ms: Vec<f64>,
 }
 
-/// How a verifier method chooses each action: the verifier, its selection rule, and the
-/// Gaussian augmentation of the candidates when there is one.
+/// How a verifier method chooses each action: the verifiers whose scores it averages (one
+/// outside an ensemble), its selection rule, and the Gaussian augmentation of the candidates
+/// when there is one.
 #[derive(Clone, Copy)]
 pub struct Chooser<'a> {
-    pub verifier: &'a VeriSpace,
+    pub verifiers: &'a [&'a VeriSpace],
     pub selection: Selection,
     pub augmentation: Option<&'a AugmentConfig>,
 }
@@ -311,7 +340,7 @@ pub fn run_episode(
                     proposal.candidates[0]
                 } else {
                     verifier_choice(
-                        chooser.verifier,
+                        chooser.verifiers,
                         chooser.selection,
                         &observation,
                         &proposal.candidates,
@@ -329,23 +358,48 @@ pub fn run_episode(
     })
 }
 
-/// The candidate that `selection` chooses from `verifier`'s scores for `observation`.
+/// The candidate that `selection` chooses for `observation` from the mean of `verifiers'`
+/// scores.
 pub fn verifier_choice(
-    verifier: &VeriSpace,
+    verifiers: &[&VeriSpace],
     selection: Selection,
     observation: &Observation,
     candidates: &[Action],
 ) -> anyhow::Result<Action> {
-    let prefix = verifier.encode_prefix(observation)?;
-    let scores: Vec<Option<f32>> = verifier
-        .score(&prefix, candidates)?
-        .scores
+    let scores: Vec<Option<f32>> = mean_scores(verifiers, observation, candidates)?
         .into_iter()
         .map(Some)
         .collect();
     let best = selection::select(selection, candidates, &scores)
         .context("the verifier returned no score")?;
     Ok(candidates[best])
+}
+
+/// Each candidate's score for `observation`, averaged over `verifiers`.
+pub fn mean_scores(
+    verifiers: &[&VeriSpace],
+    observation: &Observation,
+    candidates: &[Action],
+) -> anyhow::Result<Vec<f32>> {
+    anyhow::ensure!(!verifiers.is_empty(), "no verifier to score with");
+    let mut sums = vec![0f32; candidates.len()];
+    for verifier in verifiers {
+        let prefix = verifier.encode_prefix(observation)?;
+        let scores = verifier.score(&prefix, candidates)?.scores;
+        anyhow::ensure!(
+            scores.len() == candidates.len(),
+            "the verifier gave {} scores for {} candidates",
+            scores.len(),
+            candidates.len()
+        );
+        for (sum, score) in sums.iter_mut().zip(scores) {
+            *sum += score;
+        }
+    }
+    Ok(sums
+        .into_iter()
+        .map(|sum| sum / verifiers.len() as f32)
+        .collect())
 }
 
 /// The sampling stream of the episode from `seed` in a cell of `k` candidates.
@@ -405,6 +459,7 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
         temperature: options.temperature,
         selection: options.selection,
         augment: options.augment,
+        members: 1 + options.ensemble.len(),
     };
     let mut out = Vec::new();
     for table in &options.tables {
@@ -505,6 +560,14 @@ fn read_cells(paths: &[PathBuf]) -> anyhow::Result<Vec<Cell>> {
 /// found in the `--reuse` files.
 pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(options.episodes > 0, "--episodes must be at least 1");
+    for (i, dir) in options.ensemble.iter().enumerate() {
+        // A directory named twice would count its checkpoints twice in every mean.
+        anyhow::ensure!(
+            *dir != options.models && !options.ensemble[..i].contains(dir),
+            "--ensemble: {} is named twice (counting --models)",
+            dir.display()
+        );
+    }
     let device = Device::Cpu;
     let plan = plan(options);
     let mut distinct: Vec<(Method, Variant, usize)> = Vec::new();
@@ -529,10 +592,13 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
     // Keyed by checkpoint directory: the methods of one variant share its model.
     let mut verifiers: BTreeMap<PathBuf, VeriSpace> = BTreeMap::new();
     for (method, variant, k) in &distinct {
-        let Some(dir) = method.checkpoint(&options.models) else {
+        if to_run(*method, *variant, *k) == 0 {
             continue;
-        };
-        if !verifiers.contains_key(&dir) && to_run(*method, *variant, *k) > 0 {
+        }
+        for dir in method.checkpoints(&options.models, &options.ensemble) {
+            if verifiers.contains_key(&dir) {
+                continue;
+            }
             let model = checkpoint::load(&dir, &device).with_context(|| {
                 format!(
                     "the {} verifier: train it with `verispace train --variant <variant> --out {}`",
@@ -561,9 +627,12 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
         }
         bar.set_message(format!("{} k={k} {task} {}", method.name(), variant.slug()));
         let (selection, augmentation) = method.choice();
-        let verifier = method
-            .checkpoint(&options.models)
-            .and_then(|dir| verifiers.get(&dir));
+        // Loaded above: every method with a cell to run had all its checkpoints loaded.
+        let members: Vec<&VeriSpace> = method
+            .checkpoints(&options.models, &options.ensemble)
+            .iter()
+            .map(|dir| &verifiers[dir])
+            .collect();
         let results = run_episodes(options.episodes, options.workers, |i| {
             let seed = EVAL_FIRST_SEED + i as u64;
             // One stream per episode, so no result depends on the other cells, the other
@@ -572,8 +641,8 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             let r = run_episode(
                 &EnvConfig::default(),
                 &policy,
-                verifier.map(|verifier| Chooser {
-                    verifier,
+                (!members.is_empty()).then_some(Chooser {
+                    verifiers: &members,
                     selection,
                     augmentation: augmentation.as_ref(),
                 }),
@@ -793,6 +862,7 @@ mod tests {
             temperature: 1.0,
             selection: Selection::Argmax,
             augment: 0,
+            members: 1,
         };
         let cell = |k: usize, episodes: usize, successes: usize| Cell {
             method: verispace.name(),
@@ -841,6 +911,7 @@ mod tests {
             tasks: Task::ALL.to_vec(),
             policy: "p".into(),
             models: "models".into(),
+            ensemble: Vec::new(),
             temperature: 1.0,
             selection: Selection::Argmax,
             augment: 0,
@@ -865,6 +936,7 @@ mod tests {
             temperature: 1.0,
             selection,
             augment: 0,
+            members: 1,
         };
         // Only the table that asks for it runs RGB alone out of distribution.
         for variant in Variant::ALL {
@@ -896,6 +968,7 @@ mod tests {
             temperature: 1.0,
             selection: Selection::GripperMajority,
             augment: 5,
+            members: 1,
         };
         assert_eq!(augmented.name(), "verispace+augmented-5+gripper-majority");
         let cooler = Method::Verifier {
@@ -903,6 +976,7 @@ mod tests {
             temperature: 0.5,
             selection: Selection::GripperMajority,
             augment: 5,
+            members: 1,
         };
         assert_eq!(
             cooler.name(),
@@ -917,5 +991,20 @@ mod tests {
             Some(PathBuf::from("models/verispace"))
         );
         assert_eq!(Method::Base.checkpoint(Path::new("m")), None);
+        let ensemble = Method::Verifier {
+            variant: ModelVariant::NoDepth,
+            temperature: 1.0,
+            selection: Selection::Argmax,
+            augment: 0,
+            members: 3,
+        };
+        assert_eq!(ensemble.name(), "robomonkey+ensemble-3");
+        assert_eq!(
+            ensemble.checkpoints(Path::new("m"), &["a".into(), "b".into()]),
+            ["m", "a", "b"].map(|d| Path::new(d).join("verispace-no-depth"))
+        );
+        assert!(Method::Base
+            .checkpoints(Path::new("m"), &["a".into()])
+            .is_empty());
     }
 }

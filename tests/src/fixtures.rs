@@ -40,11 +40,12 @@ pub fn random_policy_checkpoint(dir: &Path) {
     policy::save_checkpoint(dir, &cfg, &text, &vm).expect("save the policy");
 }
 
-/// A freshly initialised tiny VeriSpace model saved to `dir`.
-pub fn random_verifier_checkpoint(dir: &Path) {
+/// A freshly initialised tiny VeriSpace model saved to `dir`, its weights drawn from `seed`
+/// (two seeds, two different models).
+pub fn random_verifier_checkpoint(dir: &Path, seed: u64) {
     let text = tiny_tokenizer();
     let cfg = ModelConfig::tiny(text.vocab_size());
-    let (model, vm) = checkpoint::init(cfg, text.clone(), sim_action_stats(), 0, &Device::Cpu)
+    let (model, vm) = checkpoint::init(cfg, text.clone(), sim_action_stats(), seed, &Device::Cpu)
         .expect("tiny verifier");
     checkpoint::save(dir, &model, &sim_action_stats(), &text, &vm).expect("save the verifier");
 }

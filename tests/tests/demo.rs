@@ -16,7 +16,7 @@ use verispace_tests::fixtures::{random_policy_checkpoint, random_verifier_checkp
 async fn the_demo_runs_base_and_verispace_through_the_fabric_and_stops_everything() {
     let root = std::env::temp_dir().join(format!("verispace-demo-{}", std::process::id()));
     random_policy_checkpoint(&root.join("policy"));
-    random_verifier_checkpoint(&root.join("verispace"));
+    random_verifier_checkpoint(&root.join("verispace"), 0);
     let metrics = free_http_addr();
     let options = DemoOptions {
         episodes: 1,

@@ -1,26 +1,31 @@
 //! `verispace eval` on one task with untrained checkpoints: the cells it writes as JSON carry
 //! the documented fields, the Markdown has its tables, the plot is a PNG, and `--reuse` takes
 //! cells from that JSON instead of running them, except those of another selection rule, with
-//! augmented candidates or at another temperature.
+//! augmented candidates, at another temperature or from an ensemble. An ensemble scores by the
+//! mean of its members' scores.
 
-use verispace_cli::eval::{eval, Cell, EvalOptions, Table};
+use candle_core::Device;
+use verispace_cli::eval::{eval, mean_scores, Cell, EvalOptions, Table};
 use verispace_common::selection::Selection;
-use verispace_sim::Task;
+use verispace_common::Action;
+use verispace_sim::{EnvConfig, Episode, Task, Variant};
 use verispace_tests::fixtures::{random_policy_checkpoint, random_verifier_checkpoint};
+use verispace_verifier::model::checkpoint;
 
 #[test]
 fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     let root = std::env::temp_dir().join(format!("verispace-eval-{}", std::process::id()));
     random_policy_checkpoint(&root.join("policy"));
     // The main table needs the full model and the RoboMonkey-style (no-depth) one.
-    random_verifier_checkpoint(&root.join("models/verispace"));
-    random_verifier_checkpoint(&root.join("models/verispace-no-depth"));
+    random_verifier_checkpoint(&root.join("models/verispace"), 0);
+    random_verifier_checkpoint(&root.join("models/verispace-no-depth"), 0);
     let options = EvalOptions {
         episodes: 1,
         tables: vec![Table::Main, Table::KScaling],
         tasks: vec![Task::Stack],
         policy: root.join("policy"),
         models: root.join("models"),
+        ensemble: Vec::new(),
         temperature: 1.0,
         selection: Selection::Argmax,
         augment: 0,
@@ -133,6 +138,39 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     );
     assert_eq!(run.cells[0], report.cells[0]);
     assert!(run.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
+    // An ensemble names its cells after its size, so again only the base policy's cell is
+    // reused; a member set without the checkpoint a table needs is refused, naming it, and so
+    // is a directory named twice.
+    let more = root.join("more-models");
+    random_verifier_checkpoint(&more.join("verispace"), 1);
+    let ensemble = |dirs: Vec<std::path::PathBuf>| {
+        eval(&EvalOptions {
+            tables: vec![Table::Main],
+            reuse: vec![root.join("eval.json")],
+            ensemble: dirs,
+            ..quiet.clone()
+        })
+    };
+    let err = ensemble(vec![more.clone()]).unwrap_err();
+    assert!(
+        format!("{err:#}").contains("more-models/verispace-no-depth"),
+        "{err:#}"
+    );
+    random_verifier_checkpoint(&more.join("verispace-no-depth"), 1);
+    for twice in [vec![root.join("models")], vec![more.clone(), more.clone()]] {
+        let err = ensemble(twice).unwrap_err();
+        assert!(
+            format!("{err:#}").contains("--ensemble") && format!("{err:#}").contains("twice"),
+            "{err:#}"
+        );
+    }
+    let run = ensemble(vec![more]).unwrap();
+    let methods: Vec<&str> = run.cells.iter().map(|c| c.method.as_str()).collect();
+    assert_eq!(
+        methods,
+        ["base", "robomonkey+ensemble-2", "verispace+ensemble-2"]
+    );
+    assert_eq!(run.cells[0], report.cells[0]);
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],
@@ -151,5 +189,38 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     })
     .unwrap_err();
     assert!(format!("{err:#}").contains("verispace-no-d3se"), "{err:#}");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn an_ensemble_scores_each_candidate_by_the_mean_of_its_members_scores() {
+    let root = std::env::temp_dir().join(format!("verispace-ensemble-{}", std::process::id()));
+    random_verifier_checkpoint(&root.join("a"), 1);
+    random_verifier_checkpoint(&root.join("b"), 2);
+    let a = checkpoint::load(&root.join("a"), &Device::Cpu).unwrap();
+    let b = checkpoint::load(&root.join("b"), &Device::Cpu).unwrap();
+    let episode = Episode::new(Task::Carrot, Variant::Nominal, 0, &EnvConfig::default());
+    let observation = episode.observation("test", &episode.render(), 0);
+    let candidates: Vec<Action> = (0..4)
+        .map(|i| {
+            let x = 0.01 * i as f32;
+            Action([x, -x, 0.005, 0.0, 0.0, 0.1 * x, (i % 2) as f32])
+        })
+        .collect();
+    let alone_a = mean_scores(&[&a], &observation, &candidates).unwrap();
+    let alone_b = mean_scores(&[&b], &observation, &candidates).unwrap();
+    assert_ne!(
+        alone_a, alone_b,
+        "the two seeds give two different verifiers"
+    );
+    let both = mean_scores(&[&a, &b], &observation, &candidates).unwrap();
+    assert_eq!(both.len(), candidates.len());
+    for ((mean, x), y) in both.iter().zip(&alone_a).zip(&alone_b) {
+        assert!(
+            (mean - (x + y) / 2.0).abs() <= 1e-5,
+            "{mean} vs {x} and {y}"
+        );
+    }
+    assert!(mean_scores(&[], &observation, &candidates).is_err());
     std::fs::remove_dir_all(&root).ok();
 }

@@ -97,8 +97,9 @@ pub struct EvalOptions {
     /// then scores its candidates with its checkpoint from `--models` and the same-named one
     /// from each of these, and chooses by the mean of their scores. The scores are
     /// Bradley-Terry logits, so their mean is the log of the members' geometric-mean odds, and
-    /// it ranks the candidates the same whichever replicas score which of them. Cells of an
-    /// ensemble carry `+ensemble-N` (N members in all) in their method name.
+    /// unlike a normalisation over the candidate set, one candidate's mean does not depend on
+    /// which others were scored with it. Cells of an ensemble carry `+ensemble-N` (N members in
+    /// all) in their method name.
     #[arg(long, value_delimiter = ',')]
     pub ensemble: Vec<PathBuf>,
     /// Candidate sampling temperature of the verifier methods. Cells at a temperature other
@@ -259,7 +260,7 @@ impl Method {
     }
 
     /// The checkpoint directories whose scores a verifier method averages: its checkpoint
-    /// under `models`, then the same-named one under each of `ensemble`. None for the base
+    /// under `models`, then the same-named one under each of `ensemble`; none for the base
     /// policy.
     pub fn checkpoints(self, models: &Path, ensemble: &[PathBuf]) -> Vec<PathBuf> {
         std::iter::once(models)

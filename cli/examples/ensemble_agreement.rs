@@ -10,14 +10,15 @@ use rand::{Rng, SeedableRng};
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::eval::mean_scores;
 use verispace_cli::train::normalised_rmse;
+use verispace_common::selection::{select, Selection};
+use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
 
-/// The index of the highest of `scores`.
-fn top(scores: &[f32]) -> usize {
-    (0..scores.len())
-        .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
-        .expect("k >= 1")
+/// The candidate the eval's argmax takes from `scores` (equal scores go to the lower index).
+fn top(candidates: &[Action], scores: &[f32]) -> usize {
+    let scores: Vec<Option<f32>> = scores.iter().copied().map(Some).collect();
+    select(Selection::Argmax, candidates, &scores).expect("k >= 1")
 }
 
 fn main() -> anyhow::Result<()> {
@@ -48,9 +49,17 @@ fn main() -> anyhow::Result<()> {
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
                 let candidates = policy.sample(&input, k, 1.0, &mut rng)?;
-                let top_a = top(&mean_scores(&[&a], &observation, &candidates)?);
-                let top_b = top(&mean_scores(&[&b], &observation, &candidates)?);
-                let chosen = top(&mean_scores(&[&a, &b], &observation, &candidates)?);
+                let scores_a = mean_scores(&[&a], &observation, &candidates)?;
+                let scores_b = mean_scores(&[&b], &observation, &candidates)?;
+                // The ensemble's mean, as `mean_scores(&[&a, &b], ..)` computes it, without
+                // scoring every candidate twice more.
+                let mean: Vec<f32> = scores_a
+                    .iter()
+                    .zip(&scores_b)
+                    .map(|(x, y)| (x + y) / 2.0)
+                    .collect();
+                let (top_a, top_b) = (top(&candidates, &scores_a), top(&candidates, &scores_b));
+                let chosen = top(&candidates, &mean);
                 let expert = expert::act(ep.world());
                 let label =
                     |i: usize| normalised_rmse(&candidates[i], &expert, &stats, &label_dims);

@@ -34,7 +34,7 @@ fn main() -> anyhow::Result<()> {
     let k: usize = args[4].parse()?;
     let episodes: u64 = args[5].parse()?;
     let stats = policy.action_tokenizer().stats().clone();
-    let label_dims = [0, 1, 2, 5, 6];
+    let label_dims = verispace_cli::train::DEFAULT_LABEL_DIMS;
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let (mut steps, mut agree, mut picks_a, mut picks_b, mut neither, mut successes) =
         (0usize, 0usize, 0usize, 0usize, 0usize, 0usize);

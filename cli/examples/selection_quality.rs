@@ -66,7 +66,7 @@ fn main() -> anyhow::Result<()> {
     let tau: f32 = args[4].parse()?;
     let episodes: u64 = args[5].parse()?;
     let stats = policy.action_tokenizer().stats().clone();
-    let label_dims = [0, 1, 2, 5, 6];
+    let label_dims = verispace_cli::train::DEFAULT_LABEL_DIMS;
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let names = ["greedy", "random", "verifier", "oracle"];
     println!(

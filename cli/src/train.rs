@@ -89,6 +89,11 @@ use data_cache::{DataKey, PreferenceData};
 /// from 0 like `verispace collect`'s.
 pub const VAL_FIRST_SEED: u64 = 500_000;
 
+/// The action dimensions the labels compare unless `--label-dims` says otherwise: translation,
+/// yaw and gripper (see [`TrainOptions::label_dims`] for why roll and pitch are left out). The
+/// flag's default spells the same list, as its help shows it.
+pub const DEFAULT_LABEL_DIMS: [usize; 5] = [0, 1, 2, 5, 6];
+
 /// The model variants: VeriSpace and the paper's ablations.
 #[derive(
     Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize, clap::ValueEnum,
@@ -1336,6 +1341,17 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
 mod tests {
     use super::*;
 
+    #[test]
+    fn the_label_dims_flag_defaults_to_the_default_label_dims() {
+        #[derive(clap::Parser)]
+        struct Train {
+            #[command(flatten)]
+            options: TrainOptions,
+        }
+        let parsed = <Train as clap::Parser>::try_parse_from(["train"]).expect("defaults parse");
+        assert_eq!(parsed.options.label_dims, DEFAULT_LABEL_DIMS);
+    }
+
     fn stats() -> ActionStats {
         ActionStats {
             q01: [-0.03, -0.03, -0.03, -0.01, -0.01, -0.2, 0.0],
@@ -1358,7 +1374,7 @@ mod tests {
         // A roll the dimensions leave out costs nothing.
         let rolled = Action([0.03, 0.0, 0.0, 0.01, 0.0, 0.0, 1.0]);
         assert_eq!(
-            normalised_rmse(&rolled, &expert, &stats(), &[0, 1, 2, 5, 6]),
+            normalised_rmse(&rolled, &expert, &stats(), &DEFAULT_LABEL_DIMS),
             0.0
         );
         assert!(normalised_rmse(&rolled, &expert, &stats(), &all) > 0.1);

@@ -35,7 +35,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         candidates: 4,
         temperature: 1.0,
         augment: 0,
-        label_dims: vec![0, 1, 2, 5, 6],
+        label_dims: verispace_cli::train::DEFAULT_LABEL_DIMS.to_vec(),
         margin: 0.01,
         labels: Labels::Rmse,
         policy_lead: 0,

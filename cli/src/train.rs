@@ -131,11 +131,13 @@ impl ModelVariant {
         match self {
             ModelVariant::Verispace => {}
             // The action point is embedded by D3SE's position encoding of depth: both
-            // ablations lose it with the rest of the 3D input.
+            // ablations lose it with the rest of the 3D input. The surface gap reads depth
+            // without D3SE.
             ModelVariant::NoDepth => {
                 cfg.use_depth = false;
                 cfg.action_point = false;
                 cfg.scene.sub_points = 1;
+                cfg.surface_gap = false;
             }
             ModelVariant::NoD3se => {
                 cfg.scene.d3se = false;
@@ -357,6 +359,12 @@ pub struct TrainOptions {
     #[arg(long)]
     #[serde(default)]
     pub gripper_state: bool,
+    /// Give each candidate the gap between the point it sends the gripper to and the surface
+    /// under it, read from the depth map (see `ModelConfig::surface_gap`); the `no-depth`
+    /// variant never has it.
+    #[arg(long)]
+    #[serde(default)]
+    pub surface_gap: bool,
     /// Take the base policy's keypoint layer (frozen) and add its token and, with depth, the
     /// 3D keypoint token after the scene tokens (see `ModelConfig::keypoints`).
     #[arg(long)]
@@ -827,6 +835,7 @@ pub fn model_config(policy: &BasePolicy, options: &TrainOptions) -> ModelConfig 
     cfg.action_point = options.action_point;
     cfg.scene.sub_points = options.sub_points;
     cfg.gripper_state = options.gripper_state;
+    cfg.surface_gap = options.surface_gap;
     cfg.keypoints = if options.keypoint_tokens {
         p.keypoints
     } else {

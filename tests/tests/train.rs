@@ -61,6 +61,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         action_point: true,
         sub_points: 2,
         gripper_state: true,
+        surface_gap: true,
         keypoint_tokens: true,
         train_vision: false,
         data_cache: None,
@@ -82,6 +83,7 @@ fn cheap_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOp
         action_point: false,
         sub_points: 1,
         gripper_state: false,
+        surface_gap: false,
         keypoint_tokens: false,
         ..tiny_options(policy, out)
     }
@@ -154,6 +156,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert!(model.config().reward_reads_action && model.config().action_point);
     assert_eq!(model.config().scene.sub_points, 2);
     assert!(model.config().gripper_state);
+    assert!(model.config().surface_gap);
     assert!(model.config().keypoints > 0);
     let before = std::fs::read(options.out.join("model.safetensors")).unwrap();
     options.steps = 5;
@@ -177,6 +180,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     options.action_point = false;
     options.sub_points = 1;
     options.gripper_state = false;
+    options.surface_gap = false;
     options.keypoint_tokens = false;
     options.error_aux = 0.0;
     // And with the vision tower trained.
@@ -199,6 +203,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert!(!model.config().reward_reads_action && !model.config().action_point);
     assert_eq!(model.config().scene.sub_points, 1);
     assert!(!model.config().gripper_state);
+    assert!(!model.config().surface_gap);
     assert_eq!(model.config().keypoints, 0);
 
     // With the augmentation, each timestep's candidates are the two initial samples and

@@ -212,6 +212,25 @@ pub fn ball_query(
         .collect()
 }
 
+/// The height of the highest of `points` (base frame, z up) that lies within horizontal
+/// distance `radius` of `(x, y)` and lower than `below_z`: the top of whatever the camera sees
+/// under a point above the table. `None` where no point lies there (beyond the table's edge,
+/// or hidden from the camera). Brute force, as the neighbourhood searches above: a few
+/// hundred thousand comparisons for a full-resolution depth map and a handful of queries.
+pub fn surface_height_below(
+    points: &[[f32; 3]],
+    (x, y): (f32, f32),
+    radius: f32,
+    below_z: f32,
+) -> Option<f32> {
+    let r2 = radius * radius;
+    points
+        .iter()
+        .filter(|p| p[2] < below_z && (p[0] - x).powi(2) + (p[1] - y).powi(2) <= r2)
+        .map(|p| p[2])
+        .max_by(f32::total_cmp)
+}
+
 /// Groups the valid points by the cubic voxel of side `voxel` that contains them, for the
 /// voxel-aggregation ablation. Groups come in voxel order (x, then y, then z) and hold indices
 /// in increasing order.
@@ -391,6 +410,27 @@ mod tests {
             assert_eq!(c.len(), u.len().min(8));
             assert_eq!(&c[..], &u[..c.len()], "the cap keeps the nearest");
         }
+    }
+
+    #[test]
+    fn surface_height_below_takes_the_highest_point_under_the_query_only() {
+        let points = [
+            [0.0, 0.0, 0.0],    // the table under the query
+            [0.01, 0.0, 0.03],  // an object's top, within the radius
+            [0.0, 0.005, 0.09], // the gripper's finger, above the cut-off
+            [0.05, 0.0, 0.06],  // a taller object beside it, outside the radius
+        ];
+        let top = |x: f32, below: f32| surface_height_below(&points, (x, 0.0), 0.02, below);
+        assert_eq!(top(0.0, 0.08), Some(0.03));
+        assert_eq!(top(0.0, 0.1), Some(0.09));
+        assert_eq!(
+            top(0.0, 0.02),
+            Some(0.0),
+            "the object's top is not below 2 cm"
+        );
+        assert_eq!(top(0.05, 0.08), Some(0.06));
+        assert_eq!(top(0.2, 0.08), None, "nothing measured there");
+        assert_eq!(top(0.0, 0.0), None, "only points strictly below count");
     }
 
     #[test]

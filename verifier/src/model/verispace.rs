@@ -1,8 +1,9 @@
 //! The VeriSpace verifier assembled: CLIP patch tokens and the back-projected depth go
 //! through the 3D scene encoding, the prompt is laid out around the scene tokens and the
 //! candidate's action tokens (which can also carry the 3D point the candidate sends the
-//! gripper to, [`ModelConfig::action_point`], and the observed gripper opening,
-//! [`ModelConfig::gripper_state`]), a Llama-style decoder reads it, and the reward
+//! gripper to, [`ModelConfig::action_point`], the observed gripper opening,
+//! [`ModelConfig::gripper_state`], and the height of that point above the surface under it,
+//! [`ModelConfig::surface_gap`]), a Llama-style decoder reads it, and the reward
 //! head scores the hidden state at the final "The quality score of the robot action is"
 //! position (and optionally the action tokens', [`ModelConfig::reward_reads_action`]).
 //!
@@ -15,9 +16,9 @@
 //! `language_model.*`; VeriSpace's own modules live under `scene.*` and `reward_head.*`, and
 //! LoRA adapters under `adapters.language_model.*`; the learned embedding of the candidates'
 //! action values ([`super::action`]) under `action_values.*`, that of the gripper
-//! opening under `robot_state.*`, the base policy's keypoint layer under `keypoints.*` and
-//! the embedding of its keypoints in 3D under `keypoints_3d.*`
-//! ([`ModelConfig::keypoints`]).
+//! opening under `robot_state.*`, the base policy's keypoint layer under `keypoints.*`, the
+//! embedding of its keypoints in 3D under `keypoints_3d.*` ([`ModelConfig::keypoints`]) and
+//! the surface-gap embedding under `surface_gap.*`.
 
 use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
@@ -30,7 +31,9 @@ use verispace_nn::lora::LoraConfig;
 use verispace_nn::vision::{Keypoints, Projector, VisionConfig, VisionEncoder};
 
 use super::action::ActionValueEncoder;
-use super::geometry::{back_project, patch_points, DepthRange, PatchPoints};
+use super::geometry::{
+    back_project, patch_points, surface_height_below, DepthRange, PatchPoints, PointMap,
+};
 use super::objective::reasoning_cross_entropy;
 use super::objective::RewardHead;
 use super::prompt::{self, Layout, Reasoning, ReasoningTargets, Segment};
@@ -38,10 +41,10 @@ use super::scene::{Aggregation, SceneConfig, SceneEncoder};
 use super::text::TextTokenizer;
 
 /// Prefixes of the weights that fine-tuning updates: the 3D modules, the projector, the LoRA
-/// adapters, the reward head, the action-value embedding, the gripper-state embedding and
-/// the 3D keypoint embedding. The vision tower, the keypoint layer and the decoder's own
-/// weights stay frozen.
-pub const TRAINED: [&str; 7] = [
+/// adapters, the reward head, the action-value embedding, the gripper-state embedding, the
+/// 3D keypoint embedding and the surface-gap embedding. The vision tower, the keypoint layer
+/// and the decoder's own weights stay frozen.
+pub const TRAINED: [&str; 8] = [
     "scene.",
     "multi_modal_projector.",
     "adapters.",
@@ -49,11 +52,26 @@ pub const TRAINED: [&str; 7] = [
     "action_values.",
     "robot_state.",
     "keypoints_3d.",
+    "surface_gap.",
 ];
 
 /// Metres per unit of the 3D keypoint embedding's inputs: the tabletop's offsets are tenths
 /// of a metre.
 const KEYPOINT_SCALE_M: f32 = 0.1;
+
+/// How far (metres, horizontally) from a point the surface under it is looked for: about the
+/// half-width of a grasped object.
+const SURFACE_RADIUS_M: f32 = 0.02;
+/// How far below the end effector (metres) the surface under it must lie. The camera sees the
+/// gripper's own fingers around the end effector, and they reach a few millimetres below it;
+/// anything higher would be the gripper rather than what lies under it.
+const SURFACE_CLEARANCE_M: f32 = 0.01;
+/// The gap (metres) given where no surface is measured, and the most any gap counts for.
+const SURFACE_GAP_CAP_M: f32 = 0.3;
+/// Metres per unit of the surface-gap features: centimetres decide a grasp.
+const SURFACE_SCALE_M: f32 = 0.05;
+/// Inputs of the surface-gap embedding (see [`surface_features`]).
+const SURFACE_FEATURES: usize = 5;
 
 /// Everything that fixes the model's shape and behaviour; stored with every checkpoint.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -112,6 +130,15 @@ pub struct ModelConfig {
     /// what the policy acts on. 0 (the default, and every checkpoint before it) has neither.
     #[serde(default)]
     pub keypoints: usize,
+    /// Whether each candidate's action tokens also carry, from the full-resolution depth map,
+    /// how high the point its translation sends the gripper to lies above the highest surface
+    /// under it, and how high the end effector lies now (see [`surface_features`]), through a
+    /// learned MLP. The scene encoding keeps one point per patch, several centimetres apart
+    /// on the tiny config's grid, too coarse to tell a gripper that has reached an object's
+    /// height from one a few centimetres above it; this reads the depth at the candidate's own
+    /// target. Needs depth.
+    #[serde(default)]
+    pub surface_gap: bool,
 }
 
 impl ModelConfig {
@@ -167,6 +194,7 @@ impl ModelConfig {
             action_point: false,
             gripper_state: false,
             keypoints: 0,
+            surface_gap: false,
         }
     }
 
@@ -222,6 +250,7 @@ impl ModelConfig {
             action_point: false,
             gripper_state: false,
             keypoints: 0,
+            surface_gap: false,
         }
     }
 
@@ -248,6 +277,9 @@ impl ModelConfig {
         if self.action_point && !(self.use_depth && self.scene.d3se) {
             return Err("action_point needs use_depth and scene.d3se (it embeds the point with D3SE's position encoding)".into());
         }
+        if self.surface_gap && !self.use_depth {
+            return Err("surface_gap needs use_depth (it reads the depth map)".into());
+        }
         Ok(())
     }
 }
@@ -270,6 +302,9 @@ pub struct Prefix {
     /// The observed robot state: the end effector's position, where the candidates'
     /// translations start, and the gripper opening.
     state: RobotState,
+    /// The depth map's measured points in the base frame, where the configuration reads the
+    /// surface under each candidate ([`ModelConfig::surface_gap`]).
+    surface: Option<std::sync::Arc<Vec<[f32; 3]>>>,
 }
 
 /// Scores and, in `generate` mode, each candidate's reasoning.
@@ -303,6 +338,7 @@ pub struct VeriSpace {
     keypoints: Option<Keypoints>,
     /// The 3D keypoint token's two layers.
     keypoints_3d: Option<(candle_nn::Linear, candle_nn::Linear)>,
+    surface_gap: Option<(candle_nn::Linear, candle_nn::Linear)>,
     text: TextTokenizer,
     actions: ActionTokenizer,
     device: Device,
@@ -383,6 +419,17 @@ impl VeriSpace {
                     ))
                 })
                 .transpose()?,
+            surface_gap: cfg
+                .surface_gap
+                .then(|| -> Result<_> {
+                    let vb = vb.pp("surface_gap");
+                    let h = cfg.decoder.hidden_size;
+                    Ok((
+                        candle_nn::linear(SURFACE_FEATURES, h, vb.pp("mlp_1"))?,
+                        candle_nn::linear(h, h, vb.pp("mlp_2"))?,
+                    ))
+                })
+                .transpose()?,
             text,
             actions,
             device,
@@ -412,8 +459,14 @@ impl VeriSpace {
     /// The candidates' action tokens embedded, `[k, 7, hidden]`: the decoder's embeddings of
     /// their ids, plus the learned embedding of their values where the model has one, plus
     /// the embedding of the point each sends the gripper to from the observed end-effector
-    /// position and of the observed gripper opening where the configuration asks for them.
-    fn candidate_embeds(&self, candidates: &[Action], state: &RobotState) -> Result<Tensor> {
+    /// position, of the observed gripper opening and of the surface gaps where the
+    /// configuration asks for them (`surface` holds the depth map's measured points then).
+    fn candidate_embeds(
+        &self,
+        candidates: &[Action],
+        state: &RobotState,
+        surface: Option<&[[f32; 3]]>,
+    ) -> Result<Tensor> {
         let ee_position = state.ee_position;
         let k = candidates.len();
         let tokens: Vec<[u32; ACTION_DIM]> =
@@ -441,7 +494,48 @@ impl VeriSpace {
             let opening = Tensor::from_vec(vec![state.gripper], (1, 1), &self.device)?;
             embeds = embeds.broadcast_add(&gripper.forward(&opening)?.unsqueeze(0)?)?;
         }
+        if let Some((mlp_1, mlp_2)) = &self.surface_gap {
+            let points = surface.expect("the surface gap reads the measured points");
+            let features: Vec<f32> = candidates
+                .iter()
+                .flat_map(|a| surface_features(points, ee_position, [a.0[0], a.0[1], a.0[2]]))
+                .collect();
+            let features = Tensor::from_vec(features, (k, SURFACE_FEATURES), &self.device)?;
+            let gap = mlp_2.forward(&mlp_1.forward(&features)?.gelu()?)?;
+            embeds = embeds.broadcast_add(&gap.unsqueeze(1)?)?;
+        }
         Ok(embeds)
+    }
+
+    /// The observation's depth back-projected into the base frame, masked to the configured
+    /// depth range.
+    fn point_map(&self, obs: &Observation) -> PointMap {
+        let cam = &obs.camera;
+        let range = DepthRange {
+            min_m: self.cfg.depth_min_m,
+            max_m: self.cfg.depth_max_m,
+        };
+        back_project(
+            &cam.depth.metres(),
+            cam.width as usize,
+            cam.height as usize,
+            &cam.intrinsics,
+            &cam.extrinsics,
+            range,
+        )
+    }
+
+    /// The measured points the surface gaps read, where the configuration has them.
+    fn surface_points(&self, obs: &Observation) -> Option<Vec<[f32; 3]>> {
+        self.cfg.surface_gap.then(|| {
+            let map = self.point_map(obs);
+            map.points
+                .iter()
+                .zip(&map.valid)
+                .filter(|(_, &valid)| valid)
+                .map(|(p, _)| *p)
+                .collect()
+        })
     }
 
     /// Geometry tokens, projected aggregated visual tokens, then, where the configuration has
@@ -465,18 +559,7 @@ impl VeriSpace {
                     grid * s
                 );
             }
-            let range = DepthRange {
-                min_m: self.cfg.depth_min_m,
-                max_m: self.cfg.depth_max_m,
-            };
-            let map = back_project(
-                &cam.depth.metres(),
-                w,
-                h,
-                &cam.intrinsics,
-                &cam.extrinsics,
-                range,
-            );
+            let map = self.point_map(obs);
             let sub = (s > 1).then(|| patch_points(&map, grid * s, grid * s));
             Some((patch_points(&map, grid, grid), sub))
         } else {
@@ -665,6 +748,7 @@ impl VeriSpace {
             instruction: obs.instruction.clone(),
             reasoning: run.reasoning.and_then(|r| r.into_iter().next()),
             state: obs.state,
+            surface: self.surface_points(obs).map(std::sync::Arc::new),
         })
     }
 
@@ -672,7 +756,11 @@ impl VeriSpace {
     pub fn score(&self, prefix: &Prefix, candidates: &[Action]) -> Result<ModelScores> {
         let k = candidates.len();
         let p = prompt::build(&prefix.instruction, self.cfg.reasoning, self.cfg.layout);
-        let actions = self.candidate_embeds(candidates, &prefix.state)?;
+        let actions = self.candidate_embeds(
+            candidates,
+            &prefix.state,
+            prefix.surface.as_deref().map(|p| &p[..]),
+        )?;
         let mut cache = prefix.cache.expand(k)?;
         let run = self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
         let scores = self
@@ -744,7 +832,8 @@ impl VeriSpace {
             )?);
         }
         let mut cache = cache.expand(k)?;
-        let actions = self.candidate_embeds(candidates, &obs.state)?;
+        let surface = self.surface_points(obs);
+        let actions = self.candidate_embeds(candidates, &obs.state, surface.as_deref())?;
         let cand = self.embed_segments(&p.candidate, obs, Some(&actions), k)?;
         let out = self
             .decoder
@@ -836,6 +925,36 @@ impl VeriSpace {
         }
         Ok(out)
     }
+}
+
+/// What the surface-gap embedding reads for a candidate whose translation is `delta` from the
+/// end effector at `ee`, from the depth map's measured `points`: how far above the highest
+/// surface under it (within [`SURFACE_RADIUS_M`] horizontally, and [`SURFACE_CLEARANCE_M`]
+/// below the gripper now, so that its own fingers do not count) the target point lies, and
+/// whether any surface was measured there; the same for the end effector now; and the
+/// difference of the two gaps, what the candidate changes. Gaps are capped at
+/// [`SURFACE_GAP_CAP_M`], which is also the gap where nothing was measured, and scaled by
+/// [`SURFACE_SCALE_M`].
+fn surface_features(points: &[[f32; 3]], ee: [f32; 3], delta: [f32; 3]) -> [f32; SURFACE_FEATURES] {
+    let target = [0, 1, 2].map(|d| ee[d] + delta[d]);
+    let gap = |at: [f32; 3], below: f32| match surface_height_below(
+        points,
+        (at[0], at[1]),
+        SURFACE_RADIUS_M,
+        below,
+    ) {
+        Some(h) => ((at[2] - h).min(SURFACE_GAP_CAP_M), 1.0),
+        None => (SURFACE_GAP_CAP_M, 0.0),
+    };
+    let (now, seen_now) = gap(ee, ee[2] - SURFACE_CLEARANCE_M);
+    let (after, seen_after) = gap(target, ee[2].min(target[2]) - SURFACE_CLEARANCE_M);
+    [
+        after / SURFACE_SCALE_M,
+        seen_after,
+        now / SURFACE_SCALE_M,
+        seen_now,
+        (after - now) / SURFACE_SCALE_M,
+    ]
 }
 
 /// The logits at the last position, `[batch, seq, vocab]` to `[batch, vocab]`.
@@ -1134,6 +1253,7 @@ pub(crate) mod tests {
             ("action-point", Box::new(|c| c.action_point = true)),
             ("sub-points", Box::new(|c| c.scene.sub_points = 4)),
             ("gripper-state", Box::new(|c| c.gripper_state = true)),
+            ("surface-gap", Box::new(|c| c.surface_gap = true)),
             ("keypoints", Box::new(|c| c.keypoints = 4)),
             (
                 "keypoints-no-depth",
@@ -1225,6 +1345,70 @@ pub(crate) mod tests {
         assert!(names
             .iter()
             .any(|n| n.starts_with("robot_state.") && TRAINED.iter().any(|p| n.starts_with(p))));
+    }
+
+    #[test]
+    fn surface_features_measure_the_gap_under_the_target_and_under_the_gripper() {
+        // A table at z = 0 on a 1 cm grid, with a 2 cm-wide object whose top is at 2.5 cm.
+        let mut points = Vec::new();
+        for i in -10i32..=10 {
+            for j in -10i32..=10 {
+                let (x, y) = (i as f32 * 0.01, j as f32 * 0.01);
+                let on_object = i.abs() <= 1 && j.abs() <= 1;
+                points.push([x, y, if on_object { 0.025 } else { 0.0 }]);
+            }
+        }
+        // The gripper 8 cm up, above the object; the candidate lowers it by 4 cm.
+        let f = surface_features(&points, [0.0, 0.0, 0.08], [0.0, 0.0, -0.04]);
+        let expected = [0.015 / 0.05, 1.0, 0.055 / 0.05, 1.0, -0.04 / 0.05];
+        for (got, want) in f.iter().zip(expected) {
+            assert!((got - want).abs() < 1e-5, "{f:?}");
+        }
+        // Lowered past the object's top, the target's surface is the table's beside it.
+        let f = surface_features(&points, [0.0, 0.0, 0.08], [0.0, 0.0, -0.06]);
+        assert!((f[0] - 0.02 / 0.05).abs() < 1e-5, "{f:?}");
+        // Beyond the measured points nothing is seen, and the gap is the cap.
+        let f = surface_features(&points, [0.5, 0.0, 0.08], [0.0, 0.0, 0.0]);
+        assert_eq!(
+            f[..4],
+            [SURFACE_GAP_CAP_M / 0.05, 0.0, SURFACE_GAP_CAP_M / 0.05, 0.0]
+        );
+    }
+
+    #[test]
+    fn the_surface_gap_reaches_the_scores_only_when_configured_and_trains() {
+        let raised = |model: &VeriSpace| score_shift(model, |s| s.ee_position[2] += 0.02);
+        let (plain, _vm) = small(Reasoning::Prompted, Layout::SharedReasoning);
+        assert_eq!(raised(&plain), 0.0);
+        let (model, vm) = small_with(|c| c.surface_gap = true);
+        assert!(
+            raised(&model) > 1e-6,
+            "the scores read the gap under the gripper"
+        );
+        let loss = model
+            .forward_train(&observation(64, 64), &candidates(3), None)
+            .unwrap()
+            .scores
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for layer in ["surface_gap.mlp_1", "surface_gap.mlp_2"] {
+            assert!(data
+                .iter()
+                .filter(|(n, _)| n.starts_with(layer))
+                .any(|(_, v)| grads.get(v.as_tensor()).is_some()));
+        }
+        assert!(data
+            .keys()
+            .filter(|n| n.starts_with("surface_gap."))
+            .all(|n| TRAINED.iter().any(|p| n.starts_with(p))));
+        // It reads the depth map, so the RGB-only model cannot have it.
+        let mut cfg = model.config().clone();
+        cfg.use_depth = false;
+        assert!(cfg.check().unwrap_err().contains("surface_gap"));
     }
 
     #[test]

@@ -1317,6 +1317,31 @@ pub(crate) mod tests {
             .fold(0.0, f32::max)
     }
 
+    /// The gradients of the summed squared scores of a training forward on the test
+    /// observation's candidates.
+    fn score_gradients(model: &VeriSpace) -> candle_core::backprop::GradStore {
+        model
+            .forward_train(&observation(64, 64), &candidates(3), None)
+            .unwrap()
+            .scores
+            .sqr()
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap()
+    }
+
+    /// Whether any of `vm`'s weights under `prefix` has a gradient in `grads`.
+    fn reached(vm: &VarMap, grads: &candle_core::backprop::GradStore, prefix: &str) -> bool {
+        vm.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .filter(|(n, _)| n.starts_with(prefix))
+            .any(|(_, v)| grads.get(v.as_tensor()).is_some())
+    }
+
     #[test]
     fn the_action_point_starts_from_the_observed_end_effector() {
         let moved = |model: &VeriSpace| score_shift(model, |s| s.ee_position[0] += 0.05);
@@ -1385,22 +1410,11 @@ pub(crate) mod tests {
             raised(&model) > 1e-6,
             "the scores read the gap under the gripper"
         );
-        let loss = model
-            .forward_train(&observation(64, 64), &candidates(3), None)
-            .unwrap()
-            .scores
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        let grads = loss.backward().unwrap();
+        let grads = score_gradients(&model);
+        assert!(
+            reached(&vm, &grads, "surface_gap.mlp_1") && reached(&vm, &grads, "surface_gap.mlp_2")
+        );
         let data = vm.data().lock().unwrap();
-        for layer in ["surface_gap.mlp_1", "surface_gap.mlp_2"] {
-            assert!(data
-                .iter()
-                .filter(|(n, _)| n.starts_with(layer))
-                .any(|(_, v)| grads.get(v.as_tensor()).is_some()));
-        }
         assert!(data
             .keys()
             .filter(|n| n.starts_with("surface_gap."))
@@ -1432,26 +1446,19 @@ pub(crate) mod tests {
             moved(&model) > 1e-6,
             "the 3D keypoints read where the gripper is"
         );
-        let obs = observation(64, 64);
-        let c = candidates(3);
-        let loss = model
-            .forward_train(&obs, &c, None)
-            .unwrap()
-            .scores
-            .sqr()
-            .unwrap()
-            .sum_all()
-            .unwrap();
-        let grads = loss.backward().unwrap();
-        let data = vm.data().lock().unwrap();
-        let reached = |prefix: &str| {
-            data.iter()
-                .filter(|(n, _)| n.starts_with(prefix))
-                .any(|(_, v)| grads.get(v.as_tensor()).is_some())
-        };
-        assert!(reached("keypoints_3d.mlp_1") && reached("keypoints_3d.mlp_2"));
+        let grads = score_gradients(&model);
+        assert!(
+            reached(&vm, &grads, "keypoints_3d.mlp_1")
+                && reached(&vm, &grads, "keypoints_3d.mlp_2")
+        );
         // The keypoint layer is the policy's and stays frozen: no trained prefix names it.
-        for name in data.keys().filter(|n| n.starts_with("keypoints.")) {
+        for name in vm
+            .data()
+            .lock()
+            .unwrap()
+            .keys()
+            .filter(|n| n.starts_with("keypoints."))
+        {
             assert!(!TRAINED.iter().any(|p| name.starts_with(p)), "{name}");
         }
     }

@@ -338,6 +338,7 @@ pub struct VeriSpace {
     keypoints: Option<Keypoints>,
     /// The 3D keypoint token's two layers.
     keypoints_3d: Option<(candle_nn::Linear, candle_nn::Linear)>,
+    /// The surface-gap embedding's two layers.
     surface_gap: Option<(candle_nn::Linear, candle_nn::Linear)>,
     text: TextTokenizer,
     actions: ActionTokenizer,

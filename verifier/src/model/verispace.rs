@@ -497,9 +497,11 @@ impl VeriSpace {
         }
         if let Some((mlp_1, mlp_2)) = &self.surface_gap {
             let points = surface.expect("the surface gap reads the measured points");
+            // The gap under the end effector now is every candidate's: one scan of the points.
+            let now = surface_gap_at(points, ee_position, ee_position[2] - SURFACE_CLEARANCE_M);
             let features: Vec<f32> = candidates
                 .iter()
-                .flat_map(|a| surface_features(points, ee_position, [a.0[0], a.0[1], a.0[2]]))
+                .flat_map(|a| surface_features(points, ee_position, [a.0[0], a.0[1], a.0[2]], now))
                 .collect();
             let features = Tensor::from_vec(features, (k, SURFACE_FEATURES), &self.device)?;
             let gap = mlp_2.forward(&mlp_1.forward(&features)?.gelu()?)?;
@@ -760,7 +762,7 @@ impl VeriSpace {
         let actions = self.candidate_embeds(
             candidates,
             &prefix.state,
-            prefix.surface.as_deref().map(|p| &p[..]),
+            prefix.surface.as_deref().map(Vec::as_slice),
         )?;
         let mut cache = prefix.cache.expand(k)?;
         let run = self.run_shared(&p.candidate, None, &mut cache, Some(&actions))?;
@@ -928,27 +930,32 @@ impl VeriSpace {
     }
 }
 
-/// What the surface-gap embedding reads for a candidate whose translation is `delta` from the
-/// end effector at `ee`, from the depth map's measured `points`: how far above the highest
-/// surface under it (within [`SURFACE_RADIUS_M`] horizontally, and [`SURFACE_CLEARANCE_M`]
-/// below the gripper now, so that its own fingers do not count) the target point lies, and
-/// whether any surface was measured there; the same for the end effector now; and the
-/// difference of the two gaps, what the candidate changes. Gaps are capped at
-/// [`SURFACE_GAP_CAP_M`], which is also the gap where nothing was measured, and scaled by
-/// [`SURFACE_SCALE_M`].
-fn surface_features(points: &[[f32; 3]], ee: [f32; 3], delta: [f32; 3]) -> [f32; SURFACE_FEATURES] {
-    let target = [0, 1, 2].map(|d| ee[d] + delta[d]);
-    let gap = |at: [f32; 3], below: f32| match surface_height_below(
-        points,
-        (at[0], at[1]),
-        SURFACE_RADIUS_M,
-        below,
-    ) {
+/// The gap (metres, capped at [`SURFACE_GAP_CAP_M`]) between `at` and the highest of
+/// `points` under it (within [`SURFACE_RADIUS_M`] horizontally and lower than `below`), and
+/// whether any was measured there; the cap where none was.
+fn surface_gap_at(points: &[[f32; 3]], at: [f32; 3], below: f32) -> (f32, f32) {
+    match surface_height_below(points, (at[0], at[1]), SURFACE_RADIUS_M, below) {
         Some(h) => ((at[2] - h).min(SURFACE_GAP_CAP_M), 1.0),
         None => (SURFACE_GAP_CAP_M, 0.0),
-    };
-    let (now, seen_now) = gap(ee, ee[2] - SURFACE_CLEARANCE_M);
-    let (after, seen_after) = gap(target, ee[2].min(target[2]) - SURFACE_CLEARANCE_M);
+    }
+}
+
+/// What the surface-gap embedding reads for a candidate whose translation is `delta` from the
+/// end effector at `ee`, from the depth map's measured `points`: the gap under the target point
+/// ([`surface_gap_at`], below [`SURFACE_CLEARANCE_M`] under the gripper now, so that its own
+/// fingers do not count) and whether a surface was measured there; `now`, the same under the
+/// end effector, `surface_gap_at(points, ee, ee[2] - SURFACE_CLEARANCE_M)`, which every
+/// candidate shares; and the difference of the two gaps, what the candidate changes. Gaps are
+/// scaled by [`SURFACE_SCALE_M`].
+fn surface_features(
+    points: &[[f32; 3]],
+    ee: [f32; 3],
+    delta: [f32; 3],
+    (now, seen_now): (f32, f32),
+) -> [f32; SURFACE_FEATURES] {
+    let target = [0, 1, 2].map(|d| ee[d] + delta[d]);
+    let (after, seen_after) =
+        surface_gap_at(points, target, ee[2].min(target[2]) - SURFACE_CLEARANCE_M);
     [
         after / SURFACE_SCALE_M,
         seen_after,
@@ -1384,17 +1391,21 @@ pub(crate) mod tests {
                 points.push([x, y, if on_object { 0.025 } else { 0.0 }]);
             }
         }
+        let features = |ee: [f32; 3], delta: [f32; 3]| {
+            let now = surface_gap_at(&points, ee, ee[2] - SURFACE_CLEARANCE_M);
+            surface_features(&points, ee, delta, now)
+        };
         // The gripper 8 cm up, above the object; the candidate lowers it by 4 cm.
-        let f = surface_features(&points, [0.0, 0.0, 0.08], [0.0, 0.0, -0.04]);
+        let f = features([0.0, 0.0, 0.08], [0.0, 0.0, -0.04]);
         let expected = [0.015 / 0.05, 1.0, 0.055 / 0.05, 1.0, -0.04 / 0.05];
         for (got, want) in f.iter().zip(expected) {
             assert!((got - want).abs() < 1e-5, "{f:?}");
         }
         // Lowered past the object's top, the target's surface is the table's beside it.
-        let f = surface_features(&points, [0.0, 0.0, 0.08], [0.0, 0.0, -0.06]);
+        let f = features([0.0, 0.0, 0.08], [0.0, 0.0, -0.06]);
         assert!((f[0] - 0.02 / 0.05).abs() < 1e-5, "{f:?}");
         // Beyond the measured points nothing is seen, and the gap is the cap.
-        let f = surface_features(&points, [0.5, 0.0, 0.08], [0.0, 0.0, 0.0]);
+        let f = features([0.5, 0.0, 0.08], [0.0, 0.0, 0.0]);
         assert_eq!(
             f[..4],
             [SURFACE_GAP_CAP_M / 0.05, 0.0, SURFACE_GAP_CAP_M / 0.05, 0.0]

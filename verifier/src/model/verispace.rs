@@ -498,7 +498,7 @@ impl VeriSpace {
         if let Some((mlp_1, mlp_2)) = &self.surface_gap {
             let points = surface.expect("the surface gap reads the measured points");
             // The gap under the end effector now is every candidate's: one scan of the points.
-            let now = surface_gap_at(points, ee_position, ee_position[2] - SURFACE_CLEARANCE_M);
+            let now = surface_gap_under_gripper(points, ee_position);
             let features: Vec<f32> = candidates
                 .iter()
                 .flat_map(|a| surface_features(points, ee_position, [a.0[0], a.0[1], a.0[2]], now))
@@ -940,13 +940,18 @@ fn surface_gap_at(points: &[[f32; 3]], at: [f32; 3], below: f32) -> (f32, f32) {
     }
 }
 
+/// The gap under the end effector at `ee` ([`surface_gap_at`], below [`SURFACE_CLEARANCE_M`]
+/// under it, so that the gripper's own fingers do not count), which every candidate shares.
+fn surface_gap_under_gripper(points: &[[f32; 3]], ee: [f32; 3]) -> (f32, f32) {
+    surface_gap_at(points, ee, ee[2] - SURFACE_CLEARANCE_M)
+}
+
 /// What the surface-gap embedding reads for a candidate whose translation is `delta` from the
 /// end effector at `ee`, from the depth map's measured `points`: the gap under the target point
 /// ([`surface_gap_at`], below [`SURFACE_CLEARANCE_M`] under the gripper now, so that its own
 /// fingers do not count) and whether a surface was measured there; `now`, the same under the
-/// end effector, `surface_gap_at(points, ee, ee[2] - SURFACE_CLEARANCE_M)`, which every
-/// candidate shares; and the difference of the two gaps, what the candidate changes. Gaps are
-/// scaled by [`SURFACE_SCALE_M`].
+/// end effector ([`surface_gap_under_gripper`]); and the difference of the two gaps, what the
+/// candidate changes. Gaps are scaled by [`SURFACE_SCALE_M`].
 fn surface_features(
     points: &[[f32; 3]],
     ee: [f32; 3],
@@ -1392,8 +1397,7 @@ pub(crate) mod tests {
             }
         }
         let features = |ee: [f32; 3], delta: [f32; 3]| {
-            let now = surface_gap_at(&points, ee, ee[2] - SURFACE_CLEARANCE_M);
-            surface_features(&points, ee, delta, now)
+            surface_features(&points, ee, delta, surface_gap_under_gripper(&points, ee))
         };
         // The gripper 8 cm up, above the object; the candidate lowers it by 4 cm.
         let f = features([0.0, 0.0, 0.08], [0.0, 0.0, -0.04]);

@@ -300,6 +300,14 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 0.0)]
     #[serde(default)]
     pub error_aux: f64,
+    /// Share of the training timesteps whose colour image is replaced by a uniform grey before
+    /// the scene is encoded (modality dropout), so that the ranking cannot rest on the RGB
+    /// features alone and the 3D path has to carry it too; serving always sees the image.
+    /// Drawn from a stream of its own, so the batch order is the one without it. Needs a
+    /// variant with depth. 0 turns it off.
+    #[arg(long, default_value_t = 0.0)]
+    #[serde(default)]
+    pub rgb_dropout: f64,
     /// Candidates per timestep whose step-3 reasoning is trained, drawn afresh at every step
     /// (the cross-entropy of all `N` would cost more than the scoring itself).
     #[arg(long, default_value_t = 2)]
@@ -584,6 +592,18 @@ fn normalised_difference(a: &Action, expert: &Action, stats: &ActionStats, d: us
 /// Prefix of the training-only weights (the `--error-aux` head): saved with the checkpoint so
 /// that `--resume` continues them, never read when scoring.
 pub const TRAIN_ONLY: &str = "train_aux.";
+
+/// Mixed into the attempt's seed for `--rgb-dropout`'s draws, so that they come from a
+/// stream of their own and leave the batch order as it is without the option.
+const RGB_DROPOUT_STREAM: u64 = 0x52_47_42_44_52_4f_50;
+
+/// `observation` with every pixel of its colour image a uniform mid-grey: what the scene
+/// encoding reads for a timestep that `--rgb-dropout` draws, depth and state unchanged.
+fn without_colour(observation: &Observation) -> Observation {
+    let mut greyed = observation.clone();
+    greyed.camera.rgb.fill(128);
+    greyed
+}
 
 /// The `--error-aux` targets of `e`, `[k, dims]`: each candidate's normalised difference from
 /// the expert's action in each label dimension.
@@ -1011,6 +1031,16 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         options.error_aux
     );
     anyhow::ensure!(
+        (0.0..1.0).contains(&options.rgb_dropout),
+        "--rgb-dropout must be a share within [0, 1), got {}",
+        options.rgb_dropout
+    );
+    anyhow::ensure!(
+        options.rgb_dropout == 0.0 || options.variant != ModelVariant::NoDepth,
+        "--rgb-dropout {} would leave the no-depth variant nothing to see: it needs depth",
+        options.rgb_dropout
+    );
+    anyhow::ensure!(
         (1..=8).contains(&options.sub_points),
         "--sub-points must be within 1..=8 (points per patch side), got {}",
         options.sub_points
@@ -1163,6 +1193,7 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
             },
         )?;
         let mut order = StdRng::seed_from_u64(seed.wrapping_add(1 + first_step as u64));
+        let mut dropout = StdRng::seed_from_u64(seed ^ RGB_DROPOUT_STREAM ^ first_step as u64);
         train_bar.set_position(first_step as u64);
         let mut recent = RunningMeans::<4>::default();
         // The checkpoint in `--out` and its validation, when this run measured it.
@@ -1178,7 +1209,14 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                     .variant
                     .reasons()
                     .then(|| e.reasoning(options.reasoning_candidates, &mut order));
-                let out = model.forward_train(&e.observation, &e.candidates, reasoning.as_ref())?;
+                let greyed;
+                let observation = if dropout.random_bool(options.rgb_dropout) {
+                    greyed = without_colour(&e.observation);
+                    &greyed
+                } else {
+                    &e.observation
+                };
+                let out = model.forward_train(observation, &e.candidates, reasoning.as_ref())?;
                 let bt = bradley_terry(&out.scores, &e.pairs)?;
                 let scores: Vec<f32> = out.scores.to_vec1()?;
                 right += ordered_share(&scores, &e.pairs) * e.pairs.len() as f32;

@@ -51,6 +51,7 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         weight_decay: 0.0,
         lambda: 0.1,
         error_aux: 0.5,
+        rgb_dropout: 0.5,
         reasoning_candidates: 2,
         checkpoint_every: 3,
         keep_best: false,
@@ -85,6 +86,7 @@ fn cheap_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOp
         gripper_state: false,
         surface_gap: false,
         keypoint_tokens: false,
+        rgb_dropout: 0.0,
         ..tiny_options(policy, out)
     }
 }
@@ -445,6 +447,46 @@ fn a_training_run_repeats_with_its_seed() {
     };
     assert_eq!(total(&again), 0.0, "the same seed trains the same weights");
     assert!(total(&other) > 0.0, "another seed trains other weights");
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn rgb_dropout_trains_on_greyed_images_and_needs_depth() {
+    let root = std::env::temp_dir().join(format!("verispace-train-rgb-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let run = |rgb_dropout: f64, name: &str| {
+        let options = TrainOptions {
+            rgb_dropout,
+            ..cheap_options(policy_dir.clone(), root.join(name))
+        };
+        train(&options).unwrap();
+        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
+    };
+    // The same seed and batch order: only the greyed images can make the weights differ.
+    let (with, without) = (run(0.9, "with"), run(0.0, "without"));
+    assert!(total_weight_difference(&with, &without) > 0.0);
+
+    let refused = |variant: ModelVariant, rgb_dropout: f64| {
+        train(&TrainOptions {
+            variant,
+            rgb_dropout,
+            ..cheap_options(policy_dir.clone(), root.join("refused"))
+        })
+        .unwrap_err()
+        .to_string()
+    };
+    let no_depth = refused(ModelVariant::NoDepth, 0.5);
+    assert!(
+        no_depth.contains("--rgb-dropout 0.5") && no_depth.contains("depth"),
+        "{no_depth}"
+    );
+    let all = refused(ModelVariant::NoSgar, 1.0);
+    assert!(
+        all.contains("--rgb-dropout") && all.contains("[0, 1)"),
+        "{all}"
+    );
+    assert!(!root.join("refused").join("model.safetensors").exists());
     std::fs::remove_dir_all(&root).ok();
 }
 

@@ -78,7 +78,7 @@ use verispace_sim::{annotate, EnvConfig, Episode, Task};
 use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::objective::bradley_terry;
 use verispace_verifier::model::prompt::{Reasoning, ReasoningTargets};
-use verispace_verifier::model::scene::Aggregation;
+use verispace_verifier::model::scene::{Aggregation, RESIDUAL_ZERO_START};
 use verispace_verifier::model::verispace::{ModelConfig, VeriSpace, TRAINED};
 
 use crate::collect::{run_expert, Chooser, Dagger};
@@ -363,6 +363,21 @@ pub struct TrainOptions {
     #[arg(long, default_value_t = 1)]
     #[serde(default = "one")]
     pub sub_points: usize,
+    /// Start the scene encoding as the identity on the image (`SceneConfig::residual`, with
+    /// the aggregation's projection and the position encoding's output layer at zero), so that
+    /// the decoder first sees the seed patches' tokens as the base policy's decoder saw them
+    /// and the 3D path can only add to them; the paper's encoding starts from fresh weights
+    /// there, which replace the tokens the projector and the decoder were trained on. Needs
+    /// GLA aggregation and depth (not `no-depth`, `fps` or `voxel`).
+    #[arg(long)]
+    #[serde(default)]
+    pub residual_scene: bool,
+    /// Seed tokens the scene encoding keeps (FPS); the configuration's default (32) keeps half
+    /// of the tiny configuration's 64 patches, all of which RGB alone sees. The `no-depth`
+    /// variant ignores it.
+    #[arg(long)]
+    #[serde(default)]
+    pub scene_seeds: Option<usize>,
     /// Give each candidate the observed gripper opening (see `ModelConfig::gripper_state`).
     #[arg(long)]
     #[serde(default)]
@@ -854,6 +869,10 @@ pub fn model_config(policy: &BasePolicy, options: &TrainOptions) -> ModelConfig 
     cfg.reward_reads_action = options.head_reads_action;
     cfg.action_point = options.action_point;
     cfg.scene.sub_points = options.sub_points;
+    cfg.scene.residual = options.residual_scene;
+    if let Some(seeds) = options.scene_seeds {
+        cfg.scene.seeds = seeds;
+    }
     cfg.gripper_state = options.gripper_state;
     cfg.surface_gap = options.surface_gap;
     cfg.keypoints = if options.keypoint_tokens {
@@ -875,6 +894,28 @@ const FROM_POLICY: [&str; 4] = [
     "language_model.",
     "keypoints.",
 ];
+
+/// Sets the weights that a residual scene encoding starts at zero
+/// ([`RESIDUAL_ZERO_START`], below the model's `scene.`) to zero: see `--residual-scene`.
+fn start_scene_at_identity(weights: &VarMap, d3se: bool) -> anyhow::Result<()> {
+    let data = weights.data().lock().expect("not poisoned");
+    let mut zeroed = 0;
+    for (name, var) in data.iter() {
+        let in_scene = name.strip_prefix("scene.");
+        if in_scene.is_some_and(|n| RESIDUAL_ZERO_START.iter().any(|z| n.starts_with(z))) {
+            var.set(&var.zeros_like()?)?;
+            zeroed += 1;
+        }
+    }
+    // The projection's weight and, with D3SE, the output layer's weight and bias.
+    let expected = if d3se { 3 } else { 1 };
+    anyhow::ensure!(
+        zeroed == expected,
+        "expected {expected} scene weights to start at zero, found {zeroed}"
+    );
+    Ok(())
+}
+
 /// Copies the policy checkpoint's vision tower, projector, decoder and keypoint layer (those
 /// of them the verifier has) into `weights`; every one must be there with the same shape.
 fn init_from_policy(weights: &VarMap, policy_dir: &Path, device: &Device) -> anyhow::Result<()> {
@@ -1041,6 +1082,20 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
         options.rgb_dropout
     );
     anyhow::ensure!(
+        !options.residual_scene
+            || !matches!(
+                options.variant,
+                ModelVariant::NoDepth | ModelVariant::Fps | ModelVariant::Voxel
+            ),
+        "--residual-scene adds each seed's own token to the GLA aggregation, which the {} \
+         variant does not have",
+        options.variant.slug()
+    );
+    anyhow::ensure!(
+        options.scene_seeds != Some(0),
+        "--scene-seeds must keep at least 1 seed token"
+    );
+    anyhow::ensure!(
         (1..=8).contains(&options.sub_points),
         "--sub-points must be within 1..=8 (points per patch side), got {}",
         options.sub_points
@@ -1169,7 +1224,10 @@ pub fn train(options: &TrainOptions) -> anyhow::Result<TrainReport> {
                 .load(dir.join("model.safetensors"))
                 .with_context(|| format!("loading {}/model.safetensors", dir.display()))?
         } else {
-            init_from_policy(&weights, &options.policy, &device)?
+            init_from_policy(&weights, &options.policy, &device)?;
+            if options.residual_scene {
+                start_scene_at_identity(&weights, cfg.scene.d3se)?
+            }
         }
         let trainable: Vec<candle_core::Var> = {
             let data = weights.data().lock().expect("not poisoned");

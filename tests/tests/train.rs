@@ -61,6 +61,8 @@ fn tiny_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOpt
         head_reads_action: true,
         action_point: true,
         sub_points: 2,
+        residual_scene: true,
+        scene_seeds: Some(6),
         gripper_state: true,
         surface_gap: true,
         keypoint_tokens: true,
@@ -87,6 +89,8 @@ fn cheap_options(policy: std::path::PathBuf, out: std::path::PathBuf) -> TrainOp
         surface_gap: false,
         keypoint_tokens: false,
         rgb_dropout: 0.0,
+        residual_scene: false,
+        scene_seeds: None,
         ..tiny_options(policy, out)
     }
 }
@@ -487,6 +491,39 @@ fn rgb_dropout_trains_on_greyed_images_and_needs_depth() {
         "{all}"
     );
     assert!(!root.join("refused").join("model.safetensors").exists());
+    std::fs::remove_dir_all(&root).ok();
+}
+
+#[test]
+fn a_residual_scene_is_served_as_trained_and_needs_the_aggregation() {
+    let root = std::env::temp_dir().join(format!("verispace-train-res-{}", std::process::id()));
+    let policy_dir = root.join("policy");
+    random_policy_checkpoint(&policy_dir);
+    let options = TrainOptions {
+        residual_scene: true,
+        scene_seeds: Some(5),
+        ..cheap_options(policy_dir.clone(), root.join("residual"))
+    };
+    train(&options).unwrap();
+    let config: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(options.out.join("config.json")).unwrap())
+            .unwrap();
+    assert_eq!(config["model"]["scene"]["residual"], true, "{config}");
+    assert_eq!(config["model"]["scene"]["seeds"], 5, "{config}");
+    // The checkpoint loads with the residual encoding it was trained with.
+    let model = checkpoint::load(&options.out, &Device::Cpu).expect("the trained checkpoint loads");
+    assert!(model.config().scene.residual);
+
+    let refused = train(&TrainOptions {
+        variant: ModelVariant::Voxel,
+        ..options.clone()
+    })
+    .unwrap_err()
+    .to_string();
+    assert!(
+        refused.contains("--residual-scene") && refused.contains("voxel"),
+        "{refused}"
+    );
     std::fs::remove_dir_all(&root).ok();
 }
 

@@ -62,6 +62,14 @@ pub struct SceneConfig {
     /// than the objects it has to grasp. Aggregation always uses the patches' own points.
     #[serde(default = "one")]
     pub sub_points: usize,
+    /// Each GLA token is its seed's own spatially-enriched token plus the aggregation of its
+    /// neighbourhood, `x~_j = x_j + sum over i in N(j) of g(p_i - p_j) * W x_i`, so that with
+    /// `W` and the position encoding's output layer started at zero the decoder first sees the
+    /// seed patches' tokens as the vision tower gave them, in the patches' raster order (FPS's
+    /// own order otherwise), and the 3D path can only add to them. Off is the paper's formula,
+    /// whose fresh `W` replaces those tokens at the start.
+    #[serde(default)]
+    pub residual: bool,
 }
 
 fn one() -> usize {
@@ -105,6 +113,11 @@ impl PositionEncoding {
         self.l2.forward(&self.l1.forward(&g)?.gelu()?)
     }
 }
+
+/// The weights that a scene encoding with [`SceneConfig::residual`] starts at zero, as prefixes
+/// below the encoder's own: the aggregation's projection `W` and the position encoding's
+/// output layer. With them at zero the encoding passes the seed patches' tokens through.
+pub const RESIDUAL_ZERO_START: [&str; 2] = ["aggregation.proj.", "position_encoding.fc2."];
 
 /// The GLA weights: the kernel `g` (offset to per-channel weights) and the projection `W`.
 pub struct LocalAggregation {
@@ -162,7 +175,12 @@ impl LocalAggregation {
             .g2
             .forward(&self.g1.forward(&offsets)?.gelu()?)?
             .reshape((s, m, ()))?;
-        g.mul(&wx)?.broadcast_mul(&mask)?.sum(1)
+        let aggregated = g.mul(&wx)?.broadcast_mul(&mask)?.sum(1)?;
+        if !cfg.residual {
+            return Ok(aggregated);
+        }
+        let own = Tensor::from_vec(seeds.iter().map(|&i| i as u32).collect(), s, dev)?;
+        aggregated.add(&x_vis.index_select(&own, 0)?)
     }
 }
 
@@ -260,7 +278,11 @@ impl SceneEncoder {
         }
         let visual = match self.cfg.aggregation {
             Aggregation::Gla | Aggregation::Fps => {
-                let seeds = seeds(patches, self.cfg.seeds);
+                let mut seeds = seeds(patches, self.cfg.seeds);
+                if self.cfg.residual {
+                    // In the patches' raster order, the order the policy's decoder read them in.
+                    seeds.sort_unstable();
+                }
                 match &self.gla {
                     Some(gla) => gla.forward(&x_vis, patches, &seeds, &self.cfg)?,
                     None => x_vis.index_select(
@@ -387,6 +409,7 @@ mod tests {
             aggregation,
             d3se,
             sub_points: 1,
+            residual: false,
         }
     }
 
@@ -558,6 +581,45 @@ mod tests {
             points,
             valid,
         }
+    }
+
+    #[test]
+    fn a_residual_encoding_started_at_zero_passes_the_seed_tokens_through() {
+        let dev = Device::Cpu;
+        let x = vision(&dev);
+        let p = patches();
+        let visual = |residual: bool| {
+            let vm = VarMap::new();
+            let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev);
+            let config = SceneConfig {
+                residual,
+                ..cfg(Aggregation::Gla, true)
+            };
+            let enc = SceneEncoder::new(config, vb).unwrap();
+            for (name, var) in vm.data().lock().unwrap().iter() {
+                if RESIDUAL_ZERO_START.iter().any(|z| name.starts_with(z)) {
+                    var.set(&var.zeros_like().unwrap()).unwrap();
+                }
+            }
+            let out = enc.forward(&x, Some(&p), None).unwrap();
+            // The geometry tokens are then the projection's bias alone, the same for every patch.
+            let geometry = out.geometry.unwrap().to_vec2::<f32>().unwrap();
+            assert!(geometry.iter().all(|row| row == &geometry[0]));
+            out.visual.to_vec2::<f32>().unwrap()
+        };
+        let mut kept = seeds(&p, 8);
+        kept.sort_unstable();
+        let seed_tokens = x
+            .index_select(
+                &Tensor::from_vec(kept.iter().map(|&i| i as u32).collect(), 8, &dev).unwrap(),
+                0,
+            )
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        assert_eq!(visual(true), seed_tokens);
+        // The paper's formula with the same weights gives nothing of the image at the start.
+        assert!(visual(false).iter().flatten().all(|v| *v == 0.0));
     }
 
     #[test]

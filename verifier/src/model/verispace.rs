@@ -176,6 +176,7 @@ impl ModelConfig {
             aggregation: Aggregation::Gla,
             d3se: true,
             sub_points: 1,
+            residual: false,
         };
         ModelConfig {
             name: "tiny".into(),
@@ -232,6 +233,7 @@ impl ModelConfig {
             aggregation: Aggregation::Gla,
             d3se: true,
             sub_points: 1,
+            residual: false,
         };
         ModelConfig {
             name: "llava-1.5-7b".into(),

@@ -15,6 +15,11 @@ use verispace_sim::{EnvConfig, Task};
 use verispace_tests::fixtures::random_policy_checkpoint;
 use verispace_verifier::model::{checkpoint, prompt::Reasoning};
 
+/// The weights of the checkpoint in `dir`, by name.
+fn weights_in(dir: &std::path::Path) -> std::collections::HashMap<String, candle_core::Tensor> {
+    candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).unwrap()
+}
+
 fn state_step(dir: &std::path::Path) -> u64 {
     let state: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("train_state.json")).unwrap())
@@ -136,11 +141,8 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     assert_eq!(state_step(&options.out), 3);
 
     // The verifier's frozen vision tower is the policy's.
-    let policy_weights =
-        candle_core::safetensors::load(policy_dir.join("model.safetensors"), &Device::Cpu).unwrap();
-    let verifier_weights =
-        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu)
-            .unwrap();
+    let policy_weights = weights_in(&policy_dir);
+    let verifier_weights = weights_in(&options.out);
     let difference = |name: &str| weight_difference(&policy_weights, &verifier_weights, name);
     assert_eq!(
         difference("vision_tower.vision_model.embeddings.patch_embedding.weight"),
@@ -192,9 +194,7 @@ fn training_builds_pairs_starts_from_the_policy_checkpoints_and_resumes() {
     // And with the vision tower trained.
     options.train_vision = true;
     let report = train(&options).unwrap();
-    let trained =
-        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu)
-            .unwrap();
+    let trained = weights_in(&options.out);
     let moved = weight_difference(
         &policy_weights,
         &trained,
@@ -441,7 +441,7 @@ fn a_training_run_repeats_with_its_seed() {
             ..cheap_options(policy_dir.clone(), root.join(name))
         };
         train(&options).unwrap();
-        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
+        weights_in(&options.out)
     };
     let (first, again, other) = (run(0, "first"), run(0, "again"), run(1, "other"));
     let names: Vec<&String> = first.keys().collect();
@@ -465,7 +465,7 @@ fn rgb_dropout_trains_on_greyed_images_and_needs_depth() {
             ..cheap_options(policy_dir.clone(), root.join(name))
         };
         train(&options).unwrap();
-        candle_core::safetensors::load(options.out.join("model.safetensors"), &Device::Cpu).unwrap()
+        weights_in(&options.out)
     };
     // The same seed and batch order: only the greyed images can make the weights differ.
     let (with, without) = (run(0.9, "with"), run(0.0, "without"));
@@ -537,9 +537,7 @@ fn the_data_cache_gives_later_runs_the_same_data_and_refuses_other_data_options(
         data_cache: Some(cache.clone()),
         ..cheap_options(policy_dir.clone(), root.join(name))
     };
-    let weights = |o: &TrainOptions| {
-        candle_core::safetensors::load(o.out.join("model.safetensors"), &Device::Cpu).unwrap()
-    };
+    let weights = |o: &TrainOptions| weights_in(&o.out);
 
     let plain = cheap_options(policy_dir.clone(), root.join("plain"));
     let plain_report = train(&plain).unwrap();
@@ -601,9 +599,7 @@ fn a_run_that_never_leaves_the_plateau_starts_again_from_fresh_weights() {
         plateau_loss,
         ..cheap_options(policy_dir.clone(), root.join(name))
     };
-    let weights = |o: &TrainOptions| {
-        candle_core::safetensors::load(o.out.join("model.safetensors"), &Device::Cpu).unwrap()
-    };
+    let weights = |o: &TrainOptions| weights_in(&o.out);
 
     let plain = options("plain", 0, 1e-6);
     let plain_report = train(&plain).unwrap();

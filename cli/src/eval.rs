@@ -2,12 +2,13 @@
 //!
 //! Every cell runs `episodes` episodes per task on the seeds from
 //! [`crate::bench::sim::EVAL_FIRST_SEED`] (never used for training). At every step the method
-//! picks the action: `base` is the policy alone, greedy (temperature 0, `k = 1`); a verifier
-//! method samples `k` candidates at `--temperature` and sends the verifier's argmax, `k = 1`
-//! being plain sampling. The step time is the decision's compute in this one process: the
-//! policy's sampling, then the verifier's prefix and scoring (the fabric overlaps the prefix
-//! with the sampling; the demo reports the fabric's own latency). Success rates come with 95 %
-//! Wilson intervals.
+//! picks the action: `base` is the policy alone, greedy (temperature 0, `k = 1`); `medoid`
+//! samples `k` candidates at `--temperature` and sends the one nearest the others, a baseline
+//! that chooses without a verifier; a verifier method samples `k` candidates at
+//! `--temperature` and sends the verifier's argmax, `k = 1` being plain sampling. The step
+//! time is the decision's compute in this one process: the policy's sampling, then the
+//! verifier's prefix and scoring (the fabric overlaps the prefix with the sampling; the demo
+//! reports the fabric's own latency). Success rates come with 95 % Wilson intervals.
 //!
 //! Verifier checkpoints live in `--models`: `verispace` for the full model and
 //! `verispace-<variant>` for each ablation (`no-depth` is also the RoboMonkey-style verifier:
@@ -27,6 +28,7 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 use verispace_common::selection::{self, Selection};
 use verispace_common::{Action, Observation};
+use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::BasePolicy;
 use verispace_sampler::augment::AugmentConfig;
 use verispace_sampler::policy::Proposal;
@@ -35,7 +37,7 @@ use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::verispace::VeriSpace;
 
 use crate::bench::sim::EVAL_FIRST_SEED;
-use crate::train::ModelVariant;
+use crate::train::{normalised_rmse, ModelVariant, DEFAULT_LABEL_DIMS};
 
 /// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained on the
 /// candidates of the served policy ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]) with
@@ -48,9 +50,11 @@ pub const SERVED_VERIFIERS: &str = "models/verifiers-policy-lead";
 )]
 #[serde(rename_all = "kebab-case")]
 pub enum Table {
-    /// Base (k = 1), RoboMonkey-style (no depth, k = 8) and VeriSpace (k = 8) per task.
+    /// Base (k = 1), the samples' medoid (k = 8, no verifier), RoboMonkey-style (no depth,
+    /// k = 8) and VeriSpace (k = 8) per task.
     Main,
-    /// VeriSpace's success and step time over k.
+    /// VeriSpace's success and step time over k, beside the samples' medoid at each k (no
+    /// verifier).
     KScaling,
     /// The ablations at k = 8.
     Ablations,
@@ -158,9 +162,9 @@ fn default_workers() -> usize {
 /// One measured cell.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Cell {
-    /// `base`, `robomonkey`, `verispace` or `verispace-<ablation>`, with the temperature,
-    /// `+augmented-N`, the selection rule and `+ensemble-N` appended where the run had them
-    /// (see [`Method::name`]).
+    /// `base`, `medoid`, `robomonkey`, `verispace` or `verispace-<ablation>`, with the
+    /// temperature, `+augmented-N`, the selection rule and `+ensemble-N` appended where the run
+    /// had them (see [`Method::name`]).
     pub method: String,
     pub task: String,
     /// The simulator variant (`nominal` outside the out-of-distribution table).
@@ -175,11 +179,15 @@ pub struct Cell {
     pub p50_step_ms: f64,
 }
 
-/// A method: the policy alone, or the policy's `k` samples ranked by a verifier and chosen
-/// from by a selection rule.
+/// A method: the policy alone, the medoid of the policy's `k` samples, or the policy's `k`
+/// samples ranked by a verifier and chosen from by a selection rule.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Method {
     Base,
+    /// The sample nearest the others ([`medoid`]), at this sampling temperature.
+    Medoid {
+        temperature: f32,
+    },
     Verifier {
         variant: ModelVariant,
         /// The candidates' sampling temperature.
@@ -199,6 +207,10 @@ impl Method {
     pub fn name(self) -> String {
         let (variant, temperature, selection, augment, members) = match self {
             Method::Base => return "base".into(),
+            Method::Medoid { temperature } if temperature != 1.0 => {
+                return format!("medoid+temperature-{temperature}")
+            }
+            Method::Medoid { .. } => return "medoid".into(),
             Method::Verifier {
                 variant,
                 temperature,
@@ -229,10 +241,10 @@ impl Method {
 
     /// How the method chooses among its candidates: the selection rule, and the sampler's
     /// augmentation with its defaults when the method has one (the draws come from each
-    /// episode's stream). The base policy has neither.
+    /// episode's stream). The base policy and the medoid have neither.
     pub fn choice(self) -> (Selection, Option<AugmentConfig>) {
         match self {
-            Method::Base => (Selection::Argmax, None),
+            Method::Base | Method::Medoid { .. } => (Selection::Argmax, None),
             Method::Verifier {
                 selection, augment, ..
             } => (
@@ -248,7 +260,7 @@ impl Method {
     /// The checkpoint directory of a verifier method under `models`.
     pub fn checkpoint(self, models: &Path) -> Option<PathBuf> {
         match self {
-            Method::Base => None,
+            Method::Base | Method::Medoid { .. } => None,
             Method::Verifier {
                 variant: ModelVariant::Verispace,
                 ..
@@ -261,7 +273,7 @@ impl Method {
 
     /// The checkpoint directories whose scores a verifier method averages: its checkpoint
     /// under `models`, then the same-named one under each of `ensemble`; none for the base
-    /// policy.
+    /// policy and the medoid.
     pub fn checkpoints(self, models: &Path, ensemble: &[PathBuf]) -> Vec<PathBuf> {
         std::iter::once(models)
             .chain(ensemble.iter().map(PathBuf::as_path))
@@ -298,14 +310,46 @@ pub struct Chooser<'a> {
     pub augmentation: Option<&'a AugmentConfig>,
 }
 
-/// Runs one episode of `task` under `variant` from `seed`, choosing each action from `k`
-/// candidates (samples at `temperature`, or their augmentation) with a verifier and a
-/// selection rule, or greedily with the policy alone when `chooser` is `None`.
+/// How each step of an episode picks its action.
+#[derive(Clone, Copy)]
+pub enum Decision<'a> {
+    /// The policy's greedy action.
+    Greedy,
+    /// The medoid of `k` samples: the samples' consensus, with no verifier.
+    Medoid,
+    /// One of `k` candidates, chosen from with verifiers.
+    Verified(Chooser<'a>),
+}
+
+/// The index of the candidate nearest the others: the least summed distance to them, by the
+/// distance `verispace train` labels its preference pairs with ([`normalised_rmse`] over its
+/// default `--label-dims`, scaled by the policy's action statistics). It is the samples'
+/// consensus, chosen without looking at the scene; ties go to the lower index.
+pub fn medoid(candidates: &[Action], stats: &ActionStats) -> Option<usize> {
+    let spread = distances_to_others(candidates, stats);
+    (0..spread.len()).min_by(|&a, &b| spread[a].total_cmp(&spread[b]))
+}
+
+/// Each candidate's summed distance to the others, as [`medoid`] measures it.
+pub fn distances_to_others(candidates: &[Action], stats: &ActionStats) -> Vec<f32> {
+    candidates
+        .iter()
+        .map(|a| {
+            candidates
+                .iter()
+                .map(|b| normalised_rmse(a, b, stats, &DEFAULT_LABEL_DIMS))
+                .sum()
+        })
+        .collect()
+}
+
+/// Runs one episode of `task` under `variant` from `seed`, each step's action picked by
+/// `decision` from `k` candidates (samples at `temperature`, or their augmentation).
 #[allow(clippy::too_many_arguments)]
 pub fn run_episode(
     env: &EnvConfig,
     policy: &BasePolicy,
-    chooser: Option<Chooser>,
+    decision: Decision,
     k: usize,
     temperature: f32,
     task: Task,
@@ -317,11 +361,17 @@ pub fn run_episode(
     let mut step_ms = Vec::new();
     while !episode.done() {
         let frame = episode.render();
-        let observation = chooser.map(|_| episode.observation("eval", &frame, 0));
+        let observation = matches!(decision, Decision::Verified(_))
+            .then(|| episode.observation("eval", &frame, 0));
         let started = Instant::now();
         let input = policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
-        let action: Action = match (chooser, observation) {
-            (Some(chooser), Some(observation)) => {
+        let action: Action = match (decision, observation) {
+            (Decision::Medoid, _) => {
+                let candidates = policy.sample(&input, k, temperature, rng)?;
+                let stats = policy.action_tokenizer().stats();
+                candidates[medoid(&candidates, stats).context("k is at least 1")?]
+            }
+            (Decision::Verified(chooser), Some(observation)) => {
                 let proposal = match chooser.augmentation {
                     Some(augmentation) => {
                         let initial = policy.sample(
@@ -462,17 +512,24 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
         augment: options.augment,
         members: 1 + options.ensemble.len(),
     };
+    let consensus = Method::Medoid {
+        temperature: options.temperature,
+    };
     let mut out = Vec::new();
     for table in &options.tables {
         match table {
             Table::Main => {
                 out.push((*table, Method::Base, Variant::Nominal, 1));
+                out.push((*table, consensus, Variant::Nominal, 8));
                 out.push((*table, verifier(NoDepth), Variant::Nominal, 8));
                 out.push((*table, verifier(Verispace), Variant::Nominal, 8));
             }
             Table::KScaling => {
                 for &k in &options.ks {
                     out.push((*table, verifier(Verispace), Variant::Nominal, k));
+                }
+                for &k in &options.ks {
+                    out.push((*table, consensus, Variant::Nominal, k));
                 }
             }
             Table::Ablations => {
@@ -639,14 +696,19 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
             // One stream per episode, so no result depends on the other cells, the other
             // episodes or the number of workers.
             let mut rng = StdRng::seed_from_u64(episode_stream(k, seed));
-            let r = run_episode(
-                &EnvConfig::default(),
-                &policy,
-                (!members.is_empty()).then_some(Chooser {
+            let decision = match method {
+                Method::Base => Decision::Greedy,
+                Method::Medoid { .. } => Decision::Medoid,
+                Method::Verifier { .. } => Decision::Verified(Chooser {
                     verifiers: &members,
                     selection,
                     augmentation: augmentation.as_ref(),
                 }),
+            };
+            let r = run_episode(
+                &EnvConfig::default(),
+                &policy,
+                decision,
                 k,
                 options.temperature,
                 task,
@@ -744,20 +806,24 @@ impl EvalReport {
             .collect()
     }
 
-    /// VeriSpace's success (pooled over tasks) and step time for every k measured.
-    pub fn k_scaling(&self) -> Vec<ScalingPoint> {
-        self.rows(Table::KScaling)
-            .into_iter()
-            .map(|(m, v, k)| {
-                let (s, n, ms) = pooled(self.find(&m, &v, k));
-                ScalingPoint {
-                    k,
-                    success_rate: s as f64 / n.max(1) as f64,
-                    ci95: wilson(s, n),
-                    p50_step_ms: ms,
-                }
-            })
-            .collect()
+    /// The k-scaling table's curves, one per method in the table's order (VeriSpace's, then
+    /// the medoid's): success pooled over tasks and step time for every k measured.
+    pub fn k_scaling(&self) -> Vec<(String, Vec<ScalingPoint>)> {
+        let mut curves: Vec<(String, Vec<ScalingPoint>)> = Vec::new();
+        for (m, v, k) in self.rows(Table::KScaling) {
+            let (s, n, ms) = pooled(self.find(&m, &v, k));
+            let point = ScalingPoint {
+                k,
+                success_rate: s as f64 / n.max(1) as f64,
+                ci95: wilson(s, n),
+                p50_step_ms: ms,
+            };
+            match curves.iter_mut().find(|(name, _)| *name == m) {
+                Some((_, points)) => points.push(point),
+                None => curves.push((m, vec![point])),
+            }
+        }
+        curves
     }
 
     /// The tables in Markdown: success with its 95 % interval, per task and pooled.
@@ -786,7 +852,10 @@ impl EvalReport {
         };
         for (table, title) in [
             (Table::Main, "Main table"),
-            (Table::KScaling, "k-scaling (VeriSpace)"),
+            (
+                Table::KScaling,
+                "k-scaling (VeriSpace, and the samples' medoid without a verifier)",
+            ),
             (Table::Ablations, "Ablations (k = 8)"),
             (Table::Ood, "Out of distribution"),
             (
@@ -834,6 +903,30 @@ mod tests {
         let [lo, hi] = wilson(0, 10);
         assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3, "{hi}");
         assert_eq!(wilson(0, 0), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn the_medoid_is_the_candidate_nearest_the_others_by_the_label_distance() {
+        let stats = ActionStats {
+            q01: [-0.03, -0.03, -0.03, -0.01, -0.01, -0.25, 0.0],
+            q99: [0.03, 0.03, 0.03, 0.01, 0.01, 0.25, 1.0],
+            mask: [true; 7],
+        };
+        let at = |x: f32, roll: f32, gripper: f32| Action([x, 0.0, 0.0, roll, 0.0, 0.0, gripper]);
+        // Along x the middle sample is central. Its roll, a dimension the label leaves out,
+        // would make the last sample the medoid if it counted.
+        let candidates = [at(-0.02, 0.0, 1.0), at(0.0, 0.01, 1.0), at(0.01, 0.0, 1.0)];
+        assert_eq!(medoid(&candidates, &stats), Some(1));
+        let spread = distances_to_others(&candidates, &stats);
+        assert!(spread[1] < spread[2] && spread[2] < spread[0], "{spread:?}");
+        // A gripper command only one sample gives puts that sample far from the consensus.
+        let split = [at(0.0, 0.0, 0.0), at(0.02, 0.0, 1.0), at(0.02, 0.0, 1.0)];
+        assert_eq!(
+            medoid(&split, &stats),
+            Some(1),
+            "ties go to the lower index"
+        );
+        assert_eq!(medoid(&[], &stats), None);
     }
 
     #[test]
@@ -927,8 +1020,18 @@ mod tests {
         let plan = plan(&options);
         assert_eq!(
             plan.len(),
-            3 + 6 + 6 + 2 * Variant::ALL.len() + 3 * Variant::ALL.len()
+            4 + 2 * 6 + 6 + 2 * Variant::ALL.len() + 3 * Variant::ALL.len()
         );
+        let medoid = Method::Medoid { temperature: 1.0 };
+        assert!(plan
+            .iter()
+            .any(|(t, m, _, k)| *t == Table::Main && *m == medoid && *k == 8));
+        assert_eq!(medoid.name(), "medoid");
+        assert_eq!(
+            Method::Medoid { temperature: 0.5 }.name(),
+            "medoid+temperature-0.5"
+        );
+        assert!(medoid.checkpoints(Path::new("m"), &["a".into()]).is_empty());
         assert!(plan
             .iter()
             .any(|(t, m, _, k)| *t == Table::Main && *m == Method::Base && *k == 1));

@@ -37,21 +37,36 @@ fn register_font() -> anyhow::Result<()> {
         .map_err(anyhow::Error::msg)
 }
 
+/// The colours of the curves, in order.
+const COLOURS: [RGBColor; 4] = [BLUE, RGBColor(0, 150, 70), RED, MAGENTA];
+
 /// Success rate (with its 95 % interval) and median step time over k, two panels side by
-/// side, k on a log2 axis.
-pub fn k_scaling(points: &[ScalingPoint], path: &Path) -> anyhow::Result<()> {
-    anyhow::ensure!(!points.is_empty(), "no k-scaling cells to plot");
+/// side, k on a log2 axis: one curve per named method, with a legend.
+pub fn k_scaling(curves: &[(String, Vec<ScalingPoint>)], path: &Path) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        curves.iter().any(|(_, points)| !points.is_empty()),
+        "no k-scaling cells to plot"
+    );
+    anyhow::ensure!(
+        curves.len() <= COLOURS.len(),
+        "{} k-scaling curves, at most {} can be told apart",
+        curves.len(),
+        COLOURS.len()
+    );
     register_font()?;
+    let points = || curves.iter().flat_map(|(_, points)| points);
     let draw = || -> Result<(), Box<dyn std::error::Error>> {
         let root = BitMapBackend::new(path, (1000, 420)).into_drawing_area();
         root.fill(&WHITE)?;
         let (left, right) = root.split_horizontally(500);
-        let max_k = points.iter().map(|p| p.k).max().unwrap_or(1) as f64;
+        let max_k = points().map(|p| p.k).max().unwrap_or(1) as f64;
         let x_range = 0.0..max_k.log2().max(1.0);
         let ticks = |x: &f64| format!("{}", 2f64.powf(*x).round());
+        let x_labels = max_k.log2() as usize + 1;
+        let log_k = |p: &ScalingPoint| (p.k as f64).log2();
 
         let mut chart = ChartBuilder::on(&left)
-            .caption("VeriSpace success over k", ("sans-serif", 20))
+            .caption("success over k", ("sans-serif", 20))
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(48)
@@ -60,24 +75,37 @@ pub fn k_scaling(points: &[ScalingPoint], path: &Path) -> anyhow::Result<()> {
             .configure_mesh()
             .x_desc("k (candidates)")
             .y_desc("success %")
-            .x_labels(points.len())
+            .x_labels(x_labels)
             .x_label_formatter(&ticks)
             .draw()?;
-        let xy = |p: &ScalingPoint| ((p.k as f64).log2(), 100.0 * p.success_rate);
-        chart.draw_series(LineSeries::new(points.iter().map(xy), &BLUE))?;
-        chart.draw_series(points.iter().map(|p| {
-            let x = (p.k as f64).log2();
-            ErrorBar::new_vertical(
-                x,
-                100.0 * p.ci95[0],
-                100.0 * p.success_rate,
-                100.0 * p.ci95[1],
-                BLUE.filled(),
-                8,
-            )
-        }))?;
+        for ((name, points), colour) in curves.iter().zip(COLOURS) {
+            chart
+                .draw_series(LineSeries::new(
+                    points.iter().map(|p| (log_k(p), 100.0 * p.success_rate)),
+                    colour,
+                ))?
+                .label(name.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], colour));
+            chart.draw_series(points.iter().map(|p| {
+                ErrorBar::new_vertical(
+                    log_k(p),
+                    100.0 * p.ci95[0],
+                    100.0 * p.success_rate,
+                    100.0 * p.ci95[1],
+                    colour.filled(),
+                    8,
+                )
+            }))?;
+        }
+        chart
+            .configure_series_labels()
+            .position(SeriesLabelPosition::LowerRight)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 14))
+            .draw()?;
 
-        let max_ms = points.iter().map(|p| p.p50_step_ms).fold(1.0, f64::max) * 1.15;
+        let max_ms = points().map(|p| p.p50_step_ms).fold(1.0, f64::max) * 1.15;
         let mut chart = ChartBuilder::on(&right)
             .caption("median step time", ("sans-serif", 20))
             .margin(12)
@@ -88,18 +116,20 @@ pub fn k_scaling(points: &[ScalingPoint], path: &Path) -> anyhow::Result<()> {
             .configure_mesh()
             .x_desc("k (candidates)")
             .y_desc("ms per step")
-            .x_labels(points.len())
+            .x_labels(x_labels)
             .x_label_formatter(&ticks)
             .draw()?;
-        chart.draw_series(LineSeries::new(
-            points.iter().map(|p| ((p.k as f64).log2(), p.p50_step_ms)),
-            &RED,
-        ))?;
-        chart.draw_series(
-            points
-                .iter()
-                .map(|p| Circle::new(((p.k as f64).log2(), p.p50_step_ms), 4, RED.filled())),
-        )?;
+        for ((_, points), colour) in curves.iter().zip(COLOURS) {
+            chart.draw_series(LineSeries::new(
+                points.iter().map(|p| (log_k(p), p.p50_step_ms)),
+                colour,
+            ))?;
+            chart.draw_series(
+                points
+                    .iter()
+                    .map(|p| Circle::new((log_k(p), p.p50_step_ms), 4, colour.filled())),
+            )?;
+        }
         root.present()?;
         Ok(())
     };
@@ -114,20 +144,30 @@ mod tests {
 
     #[test]
     fn the_k_scaling_plot_is_a_png() {
-        let points: Vec<ScalingPoint> = [1usize, 2, 4, 8]
-            .iter()
-            .map(|&k| ScalingPoint {
-                k,
-                success_rate: 0.2 + 0.05 * k as f64,
-                ci95: [0.1, 0.6],
-                p50_step_ms: 10.0 * k as f64,
-            })
-            .collect();
+        let curve = |offset: f64| -> Vec<ScalingPoint> {
+            [1usize, 2, 4, 8]
+                .iter()
+                .map(|&k| ScalingPoint {
+                    k,
+                    success_rate: offset + 0.05 * k as f64,
+                    ci95: [0.1, 0.6],
+                    p50_step_ms: 10.0 * k as f64 * (1.0 + offset),
+                })
+                .collect()
+        };
+        let curves = [
+            ("verispace".to_string(), curve(0.2)),
+            ("medoid".into(), curve(0.1)),
+        ];
         let path = std::env::temp_dir().join(format!("verispace-plot-{}.png", std::process::id()));
-        k_scaling(&points, &path).unwrap();
+        k_scaling(&curves, &path).unwrap();
         let bytes = std::fs::read(&path).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n");
         assert!(bytes.len() > 5_000, "{} bytes", bytes.len());
         std::fs::remove_file(&path).ok();
+        let five = vec![("m".to_string(), curve(0.1)); COLOURS.len() + 1];
+        let err = k_scaling(&five, &path).unwrap_err();
+        assert!(err.to_string().contains("at most 4"), "{err}");
+        assert!(k_scaling(&[("m".into(), Vec::new())], &path).is_err());
     }
 }

@@ -38,8 +38,9 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         progress: false,
     };
     let report = eval(&options).unwrap();
-    // base k=1, robomonkey k=8, verispace k=8, verispace k=1 and k=2.
-    assert_eq!(report.cells.len(), 5, "{:?}", report.cells);
+    // base k=1, medoid k=8, robomonkey k=8, verispace k=8, verispace k=1 and k=2, medoid
+    // k=1 and k=2.
+    assert_eq!(report.cells.len(), 8, "{:?}", report.cells);
     let cells: Vec<Cell> =
         serde_json::from_str(&std::fs::read_to_string(root.join("eval.json")).unwrap()).unwrap();
     assert_eq!(cells.len(), report.cells.len());
@@ -70,11 +71,15 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     }
     let md = std::fs::read_to_string(root.join("eval.md")).unwrap();
     assert!(
-        md.contains("### Main table") && md.contains("| robomonkey (k = 8) |"),
+        md.contains("### Main table")
+            && md.contains("| medoid (k = 8) |")
+            && md.contains("| robomonkey (k = 8) |"),
         "{md}"
     );
     assert!(
-        md.contains("### k-scaling") && md.contains("| verispace (k = 2) |"),
+        md.contains("### k-scaling")
+            && md.contains("| verispace (k = 2) |")
+            && md.contains("| medoid (k = 2) |"),
         "{md}"
     );
     let png = std::fs::read(root.join("k-scaling.png")).unwrap();
@@ -115,8 +120,8 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     }
     // Another selection rule, the Gaussian augmentation of the candidates or a sampling
     // temperature other than 1 names the verifier methods' cells after it (each alone is
-    // checked where the names are made), so only the base policy's cell, which has none of
-    // them, is reused and the verifier methods run.
+    // checked where the names are made; the medoid's after the temperature), so only the base
+    // policy's cell, which has none of them, is reused and the others run.
     let run = eval(&EvalOptions {
         tables: vec![Table::Main],
         reuse: vec![root.join("eval.json")],
@@ -132,15 +137,16 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
         methods,
         [
             "base".to_string(),
+            "medoid+temperature-0.5".to_string(),
             format!("robomonkey{suffix}"),
             format!("verispace{suffix}")
         ]
     );
     assert_eq!(run.cells[0], report.cells[0]);
     assert!(run.cells[1..].iter().all(|c| c.p50_step_ms > 0.0));
-    // An ensemble names its cells after its size, so again only the base policy's cell is
-    // reused; a member set without the checkpoint a table needs is refused, naming it, and so
-    // is a directory named twice.
+    // An ensemble names its verifier cells after its size, so again only the cells of the
+    // base policy and the medoid, which have no verifier, are reused; a member set without
+    // the checkpoint a table needs is refused, naming it, and so is a directory named twice.
     let more = root.join("more-models");
     random_verifier_checkpoint(&more.join("verispace"), 1);
     let ensemble = |dirs: Vec<std::path::PathBuf>| {
@@ -168,9 +174,14 @@ fn eval_writes_every_cell_as_json_markdown_and_a_plot() {
     let methods: Vec<&str> = run.cells.iter().map(|c| c.method.as_str()).collect();
     assert_eq!(
         methods,
-        ["base", "robomonkey+ensemble-2", "verispace+ensemble-2"]
+        [
+            "base",
+            "medoid",
+            "robomonkey+ensemble-2",
+            "verispace+ensemble-2"
+        ]
     );
-    assert_eq!(run.cells[0], report.cells[0]);
+    assert_eq!(run.cells[..2], report.cells[..2]);
     // A file that is not a list of cells is refused, naming the flag and the file.
     let err = eval(&EvalOptions {
         reuse: vec![root.join("eval.md")],

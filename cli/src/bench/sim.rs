@@ -83,7 +83,7 @@ pub fn policy_success(
             let success = crate::eval::run_episode(
                 config,
                 policy,
-                None,
+                crate::eval::Decision::Greedy,
                 1,
                 0.0,
                 task,

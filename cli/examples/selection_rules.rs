@@ -1,0 +1,126 @@
+//! What choosing among the base policy's samples gains with rules other than the verifier's
+//! argmax: on the evaluation seeds, each step samples `k` candidates at temperature `tau` and
+//! executes the one a rule picks, then reports the success per task. Distances are the one
+//! `verispace train` labels its preference pairs with (`normalised_rmse` over its default
+//! `--label-dims`). Rules that never look at the image:
+//! - `first`: the first sample, unranked (what one sample at `tau` gives);
+//! - `nearest-previous`: the sample nearest the action executed at the step before, so that the
+//!   motion stays as consistent from step to step as the samples allow (the first step takes
+//!   the first sample);
+//! - `medoid`: the sample with the least summed distance to the others, the samples' consensus
+//!   (`verispace eval`'s `medoid` method);
+//! - `smallest-motion`: the sample with the shortest translation.
+//!
+//! Rules that need a `VERIFIER` checkpoint:
+//! - `verifier`: the highest score, as the fabric's `argmax` selection;
+//! - `verifier-central`: the highest score among the `ceil(k / 2)` samples nearest the
+//!   consensus (least summed distance to the others), so that the verifier chooses only among
+//!   samples the policy agrees on.
+//!
+//! `cargo run --release --example selection_rules -- POLICY RULE K TAU EPISODES [VERIFIER]`.
+
+use rand::SeedableRng;
+use verispace_cli::bench::sim::EVAL_FIRST_SEED;
+use verispace_cli::eval::{distances_to_others, medoid};
+use verispace_cli::train::normalised_rmse;
+use verispace_common::Action;
+use verispace_sim::{EnvConfig, Episode, Task, Variant};
+
+const RULES: [&str; 6] = [
+    "first",
+    "nearest-previous",
+    "medoid",
+    "smallest-motion",
+    "verifier",
+    "verifier-central",
+];
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(
+        args.len() == 6 || args.len() == 7,
+        "usage: selection_rules POLICY RULE K TAU EPISODES [VERIFIER]"
+    );
+    let device = candle_core::Device::Cpu;
+    let policy = verispace_nn::policy::load_checkpoint(std::path::Path::new(&args[1]), &device)?;
+    let rule = args[2].as_str();
+    anyhow::ensure!(
+        RULES.contains(&rule),
+        "RULE is one of {RULES:?}, not {rule}"
+    );
+    let k: usize = args[3].parse()?;
+    let tau: f32 = args[4].parse()?;
+    let episodes: u64 = args[5].parse()?;
+    let verifier = match args.get(6) {
+        Some(path) => Some(verispace_verifier::model::checkpoint::load(
+            std::path::Path::new(path),
+            &device,
+        )?),
+        None => None,
+    };
+    anyhow::ensure!(
+        verifier.is_some() == rule.starts_with("verifier"),
+        "the rules verifier and verifier-central need a VERIFIER, and only they read one"
+    );
+    let stats = policy.action_tokenizer().stats().clone();
+    let label_dims = verispace_cli::train::DEFAULT_LABEL_DIMS;
+    let distance = |a: &Action, b: &Action| normalised_rmse(a, b, &stats, &label_dims);
+    let translation = |a: &Action| a.0[..3].iter().map(|x| x * x).sum::<f32>();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut total = 0;
+    for task in Task::ALL {
+        let mut successes = 0;
+        for seed in EVAL_FIRST_SEED..EVAL_FIRST_SEED + episodes {
+            let mut ep = Episode::new(task, Variant::Nominal, seed, &EnvConfig::default());
+            let mut previous: Option<Action> = None;
+            let mut step = 0u64;
+            while !ep.done() {
+                let frame = ep.render();
+                let input =
+                    policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
+                let candidates = policy.sample(&input, k, tau, &mut rng)?;
+                let spread = distances_to_others(&candidates, &stats);
+                let least = |cost: &[f32]| {
+                    (0..cost.len())
+                        .min_by(|&a, &b| cost[a].total_cmp(&cost[b]))
+                        .expect("k >= 1")
+                };
+                let chosen = match (rule, previous, &verifier) {
+                    ("nearest-previous", Some(p), _) => least(
+                        &candidates
+                            .iter()
+                            .map(|a| distance(a, &p))
+                            .collect::<Vec<_>>(),
+                    ),
+                    ("medoid", _, _) => medoid(&candidates, &stats).expect("k >= 1"),
+                    ("smallest-motion", _, _) => {
+                        least(&candidates.iter().map(translation).collect::<Vec<_>>())
+                    }
+                    (_, _, Some(verifier)) => {
+                        let observation = ep.observation("selection", &frame, step);
+                        let prefix = verifier.encode_prefix(&observation)?;
+                        let scores = verifier.score(&prefix, &candidates)?.scores;
+                        let mut eligible: Vec<usize> = (0..k).collect();
+                        if rule == "verifier-central" {
+                            eligible.sort_by(|&a, &b| spread[a].total_cmp(&spread[b]));
+                            eligible.truncate(k.div_ceil(2));
+                        }
+                        eligible
+                            .into_iter()
+                            .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+                            .expect("k >= 1")
+                    }
+                    _ => 0,
+                };
+                ep.step(&candidates[chosen]);
+                previous = Some(candidates[chosen]);
+                step += 1;
+            }
+            successes += ep.success() as usize;
+        }
+        total += successes;
+        println!("{}: {successes}/{episodes}", task.slug());
+    }
+    println!("all: {total}/{}", 4 * episodes);
+    Ok(())
+}

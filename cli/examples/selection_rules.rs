@@ -9,7 +9,9 @@
 //!   the first sample);
 //! - `medoid`: the sample with the least summed distance to the others, the samples' consensus
 //!   (`verispace eval`'s `medoid` method);
-//! - `smallest-motion`: the sample with the shortest translation.
+//! - `smallest-motion`: the sample with the shortest translation;
+//! - `oracle`: the sample nearest the scripted expert's action, a perfect verifier by the
+//!   labels' distance: the ceiling any verifier has with the policy's samples.
 //!
 //! Rules that need a `VERIFIER` checkpoint:
 //! - `verifier`: the highest score, as the fabric's `argmax` selection;
@@ -24,13 +26,14 @@ use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::eval::{distances_to_others, medoid};
 use verispace_cli::train::normalised_rmse;
 use verispace_common::Action;
-use verispace_sim::{EnvConfig, Episode, Task, Variant};
+use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
-const RULES: [&str; 6] = [
+const RULES: [&str; 7] = [
     "first",
     "nearest-previous",
     "medoid",
     "smallest-motion",
+    "oracle",
     "verifier",
     "verifier-central",
 ];
@@ -95,6 +98,15 @@ fn main() -> anyhow::Result<()> {
                     ("medoid", _, _) => medoid(&candidates, &stats).expect("k >= 1"),
                     ("smallest-motion", _, _) => {
                         least(&candidates.iter().map(translation).collect::<Vec<_>>())
+                    }
+                    ("oracle", _, _) => {
+                        let e = expert::act(ep.world());
+                        least(
+                            &candidates
+                                .iter()
+                                .map(|a| distance(a, &e))
+                                .collect::<Vec<_>>(),
+                        )
                     }
                     (_, _, Some(verifier)) => {
                         let observation = ep.observation("selection", &frame, step);

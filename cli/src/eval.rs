@@ -61,8 +61,9 @@ pub enum Table {
     /// Base against VeriSpace (k = 8) on the out-of-distribution variants.
     Ood,
     /// The out-of-distribution variants with RGB alone (the RoboMonkey-style verifier, k = 8)
-    /// beside base and VeriSpace: whether the 3D input helps where the scene departs from
-    /// the training data. Not among the default tables, which follow the paper's.
+    /// and the samples' medoid (k = 8, no verifier) beside base and VeriSpace: whether the 3D
+    /// input, or a verifier at all, helps where the scene departs from the training data. Not
+    /// among the default tables, which follow the paper's.
     OodNoDepth,
 }
 
@@ -541,6 +542,7 @@ fn plan(options: &EvalOptions) -> Vec<(Table, Method, Variant, usize)> {
                 for variant in Variant::ALL {
                     out.push((*table, Method::Base, variant, 1));
                     if *table == Table::OodNoDepth {
+                        out.push((*table, consensus, variant, 8));
                         out.push((*table, verifier(NoDepth), variant, 8));
                     }
                     out.push((*table, verifier(Verispace), variant, 8));
@@ -860,7 +862,7 @@ impl EvalReport {
             (Table::Ood, "Out of distribution"),
             (
                 Table::OodNoDepth,
-                "Out of distribution, with and without 3D input",
+                "Out of distribution, with and without 3D input and without a verifier",
             ),
         ] {
             let rows = self.rows(table);
@@ -1020,7 +1022,7 @@ mod tests {
         let plan = plan(&options);
         assert_eq!(
             plan.len(),
-            4 + 2 * 6 + 6 + 2 * Variant::ALL.len() + 3 * Variant::ALL.len()
+            4 + 2 * 6 + 6 + 2 * Variant::ALL.len() + 4 * Variant::ALL.len()
         );
         let medoid = Method::Medoid { temperature: 1.0 };
         assert!(plan

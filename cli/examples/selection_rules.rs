@@ -2,7 +2,7 @@
 //! argmax: on the evaluation seeds, each step samples `k` candidates at temperature `tau` and
 //! executes the one a rule picks, then reports the success per task. Distances are the one
 //! `verispace train` labels its preference pairs with (`normalised_rmse` over its default
-//! `--label-dims`). Rules that never look at the image:
+//! `--label-dims`). Rules without a verifier:
 //! - `first`: the first sample, unranked (what one sample at `tau` gives);
 //! - `nearest-previous`: the sample nearest the action executed at the step before, so that the
 //!   motion stays as consistent from step to step as the samples allow (the first step takes

@@ -19,6 +19,10 @@
 //!   consensus (least summed distance to the others), so that the verifier chooses only among
 //!   samples the policy agrees on.
 //!
+//! At the end it also says how central the rule's choices were: the share of steps at which
+//! the choice was the medoid, and the choice's mean rank by its summed distance to the others
+//! (0 for the medoid, about `(k - 1) / 2` for a random sample).
+//!
 //! `cargo run --release --example selection_rules -- POLICY RULE K TAU EPISODES [VERIFIER]`.
 
 use rand::SeedableRng;
@@ -71,6 +75,9 @@ fn main() -> anyhow::Result<()> {
     let translation = |a: &Action| a.0[..3].iter().map(|x| x * x).sum::<f32>();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let mut total = 0;
+    // Over all steps: how many chose a candidate no other was nearer the consensus than, and
+    // the sum of the choices' ranks by their distance to the others.
+    let (mut steps, mut central, mut rank_sum) = (0usize, 0usize, 0usize);
     for task in Task::ALL {
         let mut successes = 0;
         for seed in EVAL_FIRST_SEED..EVAL_FIRST_SEED + episodes {
@@ -124,6 +131,10 @@ fn main() -> anyhow::Result<()> {
                     }
                     _ => 0,
                 };
+                let rank = spread.iter().filter(|&&d| d < spread[chosen]).count();
+                steps += 1;
+                central += (rank == 0) as usize;
+                rank_sum += rank;
                 ep.step(&candidates[chosen]);
                 previous = Some(candidates[chosen]);
                 step += 1;
@@ -134,5 +145,12 @@ fn main() -> anyhow::Result<()> {
         println!("{}: {successes}/{episodes}", task.slug());
     }
     println!("all: {total}/{}", 4 * episodes);
+    let steps_f = steps.max(1) as f64;
+    println!(
+        "the choice is the medoid at {:.1} % of {steps} steps; its mean rank by distance to the others {:.2} (a random sample's {:.2})",
+        100.0 * central as f64 / steps_f,
+        rank_sum as f64 / steps_f,
+        (k as f64 - 1.0) / 2.0
+    );
     Ok(())
 }

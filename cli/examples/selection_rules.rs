@@ -27,7 +27,7 @@
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
-use verispace_cli::eval::{distances_to_others, medoid};
+use verispace_cli::eval::distances_to_others;
 use verispace_cli::train::normalised_rmse;
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
@@ -102,7 +102,8 @@ fn main() -> anyhow::Result<()> {
                             .map(|a| distance(a, &p))
                             .collect::<Vec<_>>(),
                     ),
-                    ("medoid", _, _) => medoid(&candidates, &stats).expect("k >= 1"),
+                    // The spread is `eval::medoid`'s, and `least` breaks ties the same way.
+                    ("medoid", _, _) => least(&spread),
                     ("smallest-motion", _, _) => {
                         least(&candidates.iter().map(translation).collect::<Vec<_>>())
                     }

@@ -10,7 +10,7 @@ use rand::{Rng, SeedableRng};
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::eval::mean_scores;
 use verispace_cli::train::normalised_rmse;
-use verispace_common::selection::{select, Selection};
+use verispace_common::selection::{Selection, Selector};
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 use verispace_verifier::model::checkpoint;
@@ -18,7 +18,10 @@ use verispace_verifier::model::checkpoint;
 /// The candidate the eval's argmax takes from `scores` (equal scores go to the lower index).
 fn top(candidates: &[Action], scores: &[f32]) -> usize {
     let scores: Vec<Option<f32>> = scores.iter().copied().map(Some).collect();
-    select(Selection::Argmax, candidates, &scores).expect("k >= 1")
+    Selector::new(Selection::Argmax, None)
+        .expect("argmax needs nothing")
+        .select(candidates, &scores)
+        .expect("k >= 1")
 }
 
 fn main() -> anyhow::Result<()> {

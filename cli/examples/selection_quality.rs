@@ -15,7 +15,7 @@ use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::train::normalised_rmse;
 use verispace_common::action::GRIPPER;
-use verispace_common::selection::{self, gripper_open, Selection};
+use verispace_common::selection::{gripper_open, Selection, Selector};
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
@@ -120,7 +120,9 @@ fn main() -> anyhow::Result<()> {
                     }
                     "majority" => {
                         let scores: Vec<Option<f32>> = scores.iter().copied().map(Some).collect();
-                        selection::select(Selection::GripperMajority, &candidates, &scores)
+                        Selector::new(Selection::GripperMajority, None)
+                            .expect("gripper-majority needs nothing")
+                            .select(&candidates, &scores)
                             .expect("every candidate is scored")
                     }
                     _ => argmax(&scores, 1.0),

@@ -17,7 +17,9 @@
 //! - `verifier`: the highest score, as the fabric's `argmax` selection;
 //! - `verifier-central`: the highest score among the `ceil(k / 2)` samples nearest the
 //!   consensus (least summed distance to the others), so that the verifier chooses only among
-//!   samples the policy agrees on.
+//!   samples the policy agrees on;
+//! - `verifier-consensus`: the `consensus` selection rule, the score and the samples'
+//!   agreement weighed equally, as the coordinator applies it.
 //!
 //! At the end it also says how central the rule's choices were: the share of steps at which
 //! the choice was the medoid, and the choice's mean rank by its summed distance to the others
@@ -27,12 +29,13 @@
 
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
-use verispace_cli::eval::distances_to_others;
+use verispace_cli::eval::selector;
 use verispace_cli::train::normalised_rmse;
+use verispace_common::selection::Selection;
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
 
-const RULES: [&str; 7] = [
+const RULES: [&str; 8] = [
     "first",
     "nearest-previous",
     "medoid",
@@ -40,6 +43,7 @@ const RULES: [&str; 7] = [
     "oracle",
     "verifier",
     "verifier-central",
+    "verifier-consensus",
 ];
 
 fn main() -> anyhow::Result<()> {
@@ -67,9 +71,11 @@ fn main() -> anyhow::Result<()> {
     };
     anyhow::ensure!(
         verifier.is_some() == rule.starts_with("verifier"),
-        "the rules verifier and verifier-central need a VERIFIER, and only they read one"
+        "the rules verifier, verifier-central and verifier-consensus need a VERIFIER, and only \
+         they read one"
     );
     let stats = policy.action_tokenizer().stats().clone();
+    let consensus = selector(Selection::Consensus, &stats);
     let label_dims = verispace_cli::train::DEFAULT_LABEL_DIMS;
     let distance = |a: &Action, b: &Action| normalised_rmse(a, b, &stats, &label_dims);
     let translation = |a: &Action| a.0[..3].iter().map(|x| x * x).sum::<f32>();
@@ -89,7 +95,7 @@ fn main() -> anyhow::Result<()> {
                 let input =
                     policy.input(&frame.rgb, frame.width, frame.height, task.instruction())?;
                 let candidates = policy.sample(&input, k, tau, &mut rng)?;
-                let spread = distances_to_others(&candidates, &stats);
+                let spread = consensus.distances_to_others(&candidates);
                 let least = |cost: &[f32]| {
                     (0..cost.len())
                         .min_by(|&a, &b| cost[a].total_cmp(&cost[b]))
@@ -120,15 +126,20 @@ fn main() -> anyhow::Result<()> {
                         let observation = ep.observation("selection", &frame, step);
                         let prefix = verifier.encode_prefix(&observation)?;
                         let scores = verifier.score(&prefix, &candidates)?.scores;
-                        let mut eligible: Vec<usize> = (0..k).collect();
-                        if rule == "verifier-central" {
-                            eligible.sort_by(|&a, &b| spread[a].total_cmp(&spread[b]));
-                            eligible.truncate(k.div_ceil(2));
+                        if rule == "verifier-consensus" {
+                            let scores: Vec<Option<f32>> = scores.into_iter().map(Some).collect();
+                            consensus.select(&candidates, &scores).expect("k >= 1")
+                        } else {
+                            let mut eligible: Vec<usize> = (0..k).collect();
+                            if rule == "verifier-central" {
+                                eligible.sort_by(|&a, &b| spread[a].total_cmp(&spread[b]));
+                                eligible.truncate(k.div_ceil(2));
+                            }
+                            eligible
+                                .into_iter()
+                                .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
+                                .expect("k >= 1")
                         }
-                        eligible
-                            .into_iter()
-                            .max_by(|&a, &b| scores[a].total_cmp(&scores[b]))
-                            .expect("k >= 1")
                     }
                     _ => 0,
                 };

@@ -25,7 +25,7 @@ use std::path::PathBuf;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
-use verispace_common::selection::Selection;
+use verispace_common::selection::{Selection, Selector};
 use verispace_common::Action;
 use verispace_dataset::{Demo, Writer};
 use verispace_nn::policy::BasePolicy;
@@ -198,7 +198,7 @@ pub fn run_expert(
                     let observation = episode.observation("dagger", &frame, 0);
                     crate::eval::verifier_choice(
                         &[&chooser.verifier],
-                        Selection::Argmax,
+                        &Selector::new(Selection::Argmax, None).expect("argmax needs nothing"),
                         &observation,
                         &candidates,
                     )?

@@ -26,7 +26,7 @@ use candle_core::Device;
 use rand::rngs::StdRng;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
-use verispace_common::selection::{self, Selection};
+use verispace_common::selection::{Selection, Selector};
 use verispace_common::{Action, Observation};
 use verispace_nn::action_tokenizer::ActionStats;
 use verispace_nn::policy::BasePolicy;
@@ -37,7 +37,7 @@ use verispace_verifier::model::checkpoint;
 use verispace_verifier::model::verispace::VeriSpace;
 
 use crate::bench::sim::EVAL_FIRST_SEED;
-use crate::train::{normalised_rmse, ModelVariant, DEFAULT_LABEL_DIMS};
+use crate::train::ModelVariant;
 
 /// The served verifier set: VeriSpace (`verispace/`) and its ablations, trained on the
 /// candidates of the served policy ([`verispace_sampler::native::DEFAULT_CHECKPOINT`]) with
@@ -111,9 +111,11 @@ pub struct EvalOptions {
     /// than 1 carry it in their method name (`+temperature-0.5`).
     #[arg(long, default_value_t = 1.0)]
     pub temperature: f32,
-    /// How the verifier methods choose from the scores: `argmax` (the paper's rule) or
+    /// How the verifier methods choose from the scores: `argmax` (the paper's rule),
     /// `gripper-majority` (the highest score among the candidates whose gripper command most
-    /// candidates give). Cells of a rule other than the argmax carry it in their method name.
+    /// candidates give) or `consensus` (the score and the samples' agreement weighed equally,
+    /// by the base policy's action ranges; the coordinator's `selection` of that name). Cells
+    /// of a rule other than the argmax carry it in their method name.
     #[arg(long, default_value = "argmax")]
     pub selection: Selection,
     /// RoboMonkey's Gaussian augmentation of the verifier methods' candidates (the sampler's
@@ -307,7 +309,7 @@ pub struct EpisodeResult {
 #[derive(Clone, Copy)]
 pub struct Chooser<'a> {
     pub verifiers: &'a [&'a VeriSpace],
-    pub selection: Selection,
+    pub selector: Selector,
     pub augmentation: Option<&'a AugmentConfig>,
 }
 
@@ -323,25 +325,19 @@ pub enum Decision<'a> {
 }
 
 /// The index of the candidate nearest the others: the least summed distance to them, by the
-/// distance `verispace train` labels its preference pairs with ([`normalised_rmse`] over its
-/// default `--label-dims`, scaled by the policy's action statistics). It is the samples'
-/// consensus, chosen without looking at the scene; ties go to the lower index.
+/// distance `verispace train` labels its preference pairs with (the RMSE over its default
+/// `--label-dims`, scaled by the policy's action statistics), which the `consensus` selection
+/// rule weighs as well. It is the samples' consensus, chosen without looking at the scene; ties
+/// go to the lower index.
 pub fn medoid(candidates: &[Action], stats: &ActionStats) -> Option<usize> {
-    let spread = distances_to_others(candidates, stats);
+    let spread = selector(Selection::Consensus, stats).distances_to_others(candidates);
     (0..spread.len()).min_by(|&a, &b| spread[a].total_cmp(&spread[b]))
 }
 
-/// Each candidate's summed distance to the others, as [`medoid`] measures it.
-pub fn distances_to_others(candidates: &[Action], stats: &ActionStats) -> Vec<f32> {
-    candidates
-        .iter()
-        .map(|a| {
-            candidates
-                .iter()
-                .map(|b| normalised_rmse(a, b, stats, &DEFAULT_LABEL_DIMS))
-                .sum()
-        })
-        .collect()
+/// The selector of `rule` with the policy's action ranges, which every rule accepts.
+pub fn selector(rule: Selection, stats: &ActionStats) -> Selector {
+    Selector::new(rule, Some(stats.ranges()))
+        .expect("an action tokenizer's statistics have q01 below q99")
 }
 
 /// Runs one episode of `task` under `variant` from `seed`, each step's action picked by
@@ -393,7 +389,7 @@ pub fn run_episode(
                 } else {
                     verifier_choice(
                         chooser.verifiers,
-                        chooser.selection,
+                        &chooser.selector,
                         &observation,
                         &proposal.candidates,
                     )?
@@ -410,11 +406,11 @@ pub fn run_episode(
     })
 }
 
-/// The candidate that `selection` chooses for `observation` from the mean of `verifiers'`
+/// The candidate that `selector` chooses for `observation` from the mean of `verifiers'`
 /// scores.
 pub fn verifier_choice(
     verifiers: &[&VeriSpace],
-    selection: Selection,
+    selector: &Selector,
     observation: &Observation,
     candidates: &[Action],
 ) -> anyhow::Result<Action> {
@@ -422,7 +418,8 @@ pub fn verifier_choice(
         .into_iter()
         .map(Some)
         .collect();
-    let best = selection::select(selection, candidates, &scores)
+    let best = selector
+        .select(candidates, &scores)
         .context("the verifier returned no score")?;
     Ok(candidates[best])
 }
@@ -703,7 +700,7 @@ pub fn eval(options: &EvalOptions) -> anyhow::Result<EvalReport> {
                 Method::Medoid { .. } => Decision::Medoid,
                 Method::Verifier { .. } => Decision::Verified(Chooser {
                     verifiers: &members,
-                    selection,
+                    selector: selector(selection, policy.action_tokenizer().stats()),
                     augmentation: augmentation.as_ref(),
                 }),
             };
@@ -919,7 +916,7 @@ mod tests {
         // would make the last sample the medoid if it counted.
         let candidates = [at(-0.02, 0.0, 1.0), at(0.0, 0.01, 1.0), at(0.01, 0.0, 1.0)];
         assert_eq!(medoid(&candidates, &stats), Some(1));
-        let spread = distances_to_others(&candidates, &stats);
+        let spread = selector(Selection::Consensus, &stats).distances_to_others(&candidates);
         assert!(spread[1] < spread[2] && spread[2] < spread[0], "{spread:?}");
         // A gripper command only one sample gives puts that sample far from the consensus.
         let split = [at(0.0, 0.0, 0.0), at(0.02, 0.0, 1.0), at(0.02, 0.0, 1.0)];
@@ -1068,6 +1065,10 @@ mod tests {
         assert_eq!(
             no_depth(Selection::GripperMajority).name(),
             "robomonkey+gripper-majority"
+        );
+        assert_eq!(
+            no_depth(Selection::Consensus).name(),
+            "robomonkey+consensus"
         );
         let augmented = Method::Verifier {
             variant: ModelVariant::Verispace,

@@ -91,8 +91,9 @@ pub const VAL_FIRST_SEED: u64 = 500_000;
 
 /// The action dimensions the labels compare unless `--label-dims` says otherwise: translation,
 /// yaw and gripper (see [`TrainOptions::label_dims`] for why roll and pitch are left out). The
-/// flag's default spells the same list, as its help shows it.
-pub const DEFAULT_LABEL_DIMS: [usize; 5] = [0, 1, 2, 5, 6];
+/// flag's default spells the same list, as its help shows it. The `consensus` selection rule
+/// compares candidates by the same dimensions.
+pub const DEFAULT_LABEL_DIMS: [usize; 5] = verispace_common::selection::CONSENSUS_DIMS;
 
 /// The model variants: VeriSpace and the paper's ablations.
 #[derive(
@@ -596,12 +597,7 @@ pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats, dims: &
 /// `a - expert` in dimension `d`, divided by the dimension's q01..q99 range (the gripper's
 /// is 0..1).
 fn normalised_difference(a: &Action, expert: &Action, stats: &ActionStats, d: usize) -> f32 {
-    let range = if stats.mask[d] {
-        stats.q99[d] - stats.q01[d]
-    } else {
-        1.0
-    };
-    (a.0[d] - expert.0[d]) / range
+    (a.0[d] - expert.0[d]) / stats.ranges()[d]
 }
 
 /// Prefix of the training-only weights (the `--error-aux` head): saved with the checkpoint so

@@ -25,7 +25,7 @@ pub const PROTOCOL_VERSION: u32 = 1;
 pub struct StepFlags {
     /// No candidate was scored in time; the action is the configured fallback.
     pub fallback: bool,
-    /// Some, not all, candidates were scored in time; the argmax is over those that were.
+    /// Some, not all, candidates were scored in time; the selection is among those that were.
     pub degraded: bool,
     /// A newer observation from the same robot arrived while this step was in progress (on
     /// an action), or replaced this observation before its step started (on a decision record
@@ -56,7 +56,7 @@ pub struct StageTimings {
     pub sample_ms: f32,
     /// Scoring on the replicas, including re-dispatches.
     pub verify_ms: f32,
-    /// Taking the argmax or applying the fallback.
+    /// Applying the selection rule (the argmax by default) or the fallback.
     pub select_ms: f32,
     /// Publishing the action message.
     pub publish_ms: f32,

@@ -35,7 +35,7 @@ use verispace_common::net::ZenohSettings;
 use verispace_common::protocol::{
     self, ActionMsg, DecisionRecord, Rejection, StageTimings, StepFlags, PROTOCOL_VERSION,
 };
-use verispace_common::selection::{self, Selection};
+use verispace_common::selection::{Selection, Selector};
 use verispace_common::{keys, telemetry, validate, Action, Limits, Observation};
 
 use dispatch::{AttemptError, DispatchPolicy, ScoreTransport};
@@ -95,10 +95,16 @@ pub struct Config {
     /// fails is re-dispatched with the candidates themselves, as without it. When the sampler
     /// returns fewer than `k`, each share covers what of its range the set has.
     pub early_shares: bool,
-    /// How the scores choose the action: `argmax` (the paper's rule) or `gripper-majority`
-    /// (the highest score among the candidates that give the gripper command most candidates
-    /// give).
+    /// How the scores choose the action: `argmax` (the paper's rule), `gripper-majority` (the
+    /// highest score among the candidates that give the gripper command most candidates give)
+    /// or `consensus` (the score standardised over the step's candidates, less each
+    /// candidate's standardised summed distance to the others, so that the samples' agreement
+    /// counts as much as the verifier; needs `action_ranges`).
     pub selection: Selection,
+    /// The base policy's range of each action dimension (its q99 - q01; 1 for the gripper),
+    /// which the `consensus` rule divides each dimension's difference by;
+    /// `deploy/coordinator.toml` gives the shipped policy's. Unused by the other rules.
+    pub action_ranges: Option<[f32; 7]>,
     /// Raw observations kept per robot for replicas and samplers that missed them.
     pub store_steps: usize,
 }
@@ -119,6 +125,7 @@ impl Default for Config {
             fallback: Fallback::Hold,
             early_shares: true,
             selection: Selection::Argmax,
+            action_ranges: None,
             store_steps: 8,
         }
     }
@@ -138,6 +145,12 @@ pub enum CoordinatorError {
 }
 
 impl Config {
+    /// The selection rule with what it needs, or why the configuration does not give it.
+    fn selector(&self) -> Result<Selector, CoordinatorError> {
+        Selector::new(self.selection, self.action_ranges)
+            .map_err(|e| CoordinatorError::Config(e.to_string()))
+    }
+
     fn check(&self) -> Result<(), CoordinatorError> {
         let bad = |m: String| Err(CoordinatorError::Config(m));
         validate::check_k(self.k, &self.limits).or_else(|e| bad(e.to_string()))?;
@@ -176,6 +189,7 @@ struct Lane {
 
 struct Shared {
     config: Config,
+    selector: Selector,
     session: zenoh::Session,
     metrics: Arc<Metrics>,
     replicas: LiveSet,
@@ -193,6 +207,7 @@ struct Shared {
 /// Runs the coordinator until `shutdown` is cancelled.
 pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), CoordinatorError> {
     config.check()?;
+    let selector = config.selector()?;
     let registry = Registry::new();
     let metrics = Arc::new(Metrics::new(&registry, config.fallback.label()));
     let session = config.zenoh.open().await?;
@@ -250,6 +265,7 @@ pub async fn run(config: Config, shutdown: CancellationToken) -> Result<(), Coor
 
     let shared = Arc::new(Shared {
         config,
+        selector,
         session: session.clone(),
         metrics,
         replicas,
@@ -631,7 +647,7 @@ async fn run_step(shared: &Shared, arrival: &Arrival) -> (Action, DecisionRecord
         .observe(verify_time.as_secs_f64());
 
     let t2 = Instant::now();
-    let best = selection::select(config.selection, &candidates, &record.scores);
+    let best = shared.selector.select(&candidates, &record.scores);
     let action = match best {
         Some(i) => {
             let scored = record.scores.iter().filter(|s| s.is_some()).count();

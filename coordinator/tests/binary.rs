@@ -47,3 +47,25 @@ fn refuses_unknown_fields_and_out_of_range_k() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("`k`") && err.contains("[1, 64]"), "{err}");
 }
+
+#[test]
+fn consensus_selection_needs_the_policys_action_ranges() {
+    let run = |sets: &[&str]| {
+        let mut args = vec!["--set", r#"http_addr="127.0.0.1:0""#];
+        for s in sets {
+            args.extend(["--set", s]);
+        }
+        Command::new(BIN).args(&args).output().unwrap()
+    };
+    let out = run(&[r#"selection="consensus""#]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("action_ranges"), "{err}");
+    let out = run(&[
+        r#"selection="consensus""#,
+        "action_ranges=[0.05, 0.05, 0.0, 1.0, 1.0, 1.0, 1.0]",
+    ]);
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("action_ranges[2]"), "{err}");
+}

@@ -24,6 +24,21 @@ pub struct ActionStats {
     pub mask: [bool; ACTION_DIM],
 }
 
+impl ActionStats {
+    /// Each dimension's range, q99 - q01, and 1 for a dimension left unnormalised (the
+    /// gripper, whose opening already spans 0..1): what a difference between two actions is
+    /// divided by to compare dimensions of different units.
+    pub fn ranges(&self) -> [f32; ACTION_DIM] {
+        std::array::from_fn(|d| {
+            if self.mask[d] {
+                self.q99[d] - self.q01[d]
+            } else {
+                1.0
+            }
+        })
+    }
+}
+
 /// Why statistics or tokens were refused.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum TokenizerError {

@@ -8,7 +8,8 @@
 use std::collections::HashSet;
 use std::time::Duration;
 
-use verispace_common::selection::{self, gripper_open, Selection};
+use verispace_common::protocol::DecisionRecord;
+use verispace_common::selection::{gripper_open, Selection, Selector};
 use verispace_common::Action;
 use verispace_tests::doubles::{reference_score, scripted_candidate, FakeOpenVla};
 use verispace_tests::harness::{self, test_observation, Fabric, Spawned, TestRobot};
@@ -116,33 +117,48 @@ async fn k32_three_replicas() {
     run_case(32, 3, true).await;
 }
 
-/// With `selection = "gripper-majority"` the coordinator executes the best-scored candidate
-/// among those whose gripper command most candidates give: where the argmax closes the gripper
-/// against the majority's open, another candidate is sent.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn gripper_majority_selection() {
+/// Twenty verified steps of a fabric whose coordinator runs with `coordinator_sets` and has
+/// `replicas` test replicas: each step's candidates, its decision record and the index chosen.
+async fn selected_steps(
+    replicas: usize,
+    coordinator_sets: &[&str],
+) -> Vec<(Vec<Action>, DecisionRecord, usize)> {
     let mut fabric = Fabric::new().await;
     fabric.start_test_sampler("sampler-a", 1.0).await;
-    fabric.start_test_replica("replica-0", 1.0, 0.2).await;
-    fabric
-        .start_coordinator(&["k=8", r#"selection="gripper-majority""#])
-        .await;
+    for r in 0..replicas {
+        fabric
+            .start_test_replica(&format!("replica-{r}"), 1.0, 0.2)
+            .await;
+    }
+    fabric.start_coordinator(coordinator_sets).await;
     fabric.wait_coordinator().await;
     let robot = TestRobot::new(&fabric.router.session, "arm-1").await;
     let first = robot.first_step(0, Duration::from_secs(20)).await;
-    let mut overruled = 0;
+    let mut steps = Vec::new();
     for step in first..first + 20 {
         let obs = test_observation("arm-1", step, 224, 224);
         let (action, record) = robot.step(&obs, Duration::from_secs(5)).await.unwrap();
         assert!(action.verified && !record.flags.degraded, "{record:?}");
         let candidates: Vec<Action> = record.candidates.iter().map(|c| Action(*c)).collect();
-        // Five of the eight scripted candidates are open.
         let chosen = record.chosen.expect("a verified step has a choice") as usize;
+        steps.push((candidates, record, chosen));
+    }
+    steps
+}
+
+/// With `selection = "gripper-majority"` the coordinator executes the best-scored candidate
+/// among those whose gripper command most candidates give: where the argmax closes the gripper
+/// against the majority's open, another candidate is sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gripper_majority_selection() {
+    let majority = Selector::new(Selection::GripperMajority, None).unwrap();
+    let mut overruled = 0;
+    for (candidates, record, chosen) in
+        selected_steps(1, &["k=8", r#"selection="gripper-majority""#]).await
+    {
+        // Five of the eight scripted candidates are open.
         assert!(gripper_open(&candidates[chosen]), "{record:?}");
-        assert_eq!(
-            Some(chosen),
-            selection::select(Selection::GripperMajority, &candidates, &record.scores)
-        );
+        assert_eq!(Some(chosen), majority.select(&candidates, &record.scores));
         let argmax = harness::argmax(&record.scores);
         if !gripper_open(&candidates[argmax]) {
             assert_ne!(chosen, argmax);
@@ -150,6 +166,35 @@ async fn gripper_majority_selection() {
         }
     }
     assert!(overruled > 0, "the argmax was open on every step");
+}
+
+/// With `selection = "consensus"` the coordinator executes the candidate whose standardised
+/// score less its standardised distance to the others is highest, by the configured action
+/// ranges, with the scores of two replicas; on some steps that is not the argmax.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn consensus_selection() {
+    let ranges = [0.04, 0.04, 0.04, 1.0, 1.0, 1.0, 1.0];
+    let consensus = Selector::new(Selection::Consensus, Some(ranges)).unwrap();
+    let sets = [
+        "k=8",
+        r#"selection="consensus""#,
+        &format!("action_ranges={ranges:?}"),
+    ];
+    let mut overruled = 0;
+    for (candidates, record, chosen) in selected_steps(2, &sets).await {
+        assert_eq!(
+            Some(chosen),
+            consensus.select(&candidates, &record.scores),
+            "{record:?}"
+        );
+        if chosen != harness::argmax(&record.scores) {
+            overruled += 1;
+        }
+    }
+    assert!(
+        overruled > 0,
+        "the consensus never differed from the argmax"
+    );
 }
 
 /// The product sampler binary against a fake OpenVLA REST server, with Gaussian augmentation

@@ -206,10 +206,18 @@ fn every_entry_point_defaults_to_the_same_shipped_stack() {
     let sampler: verispace_sampler::Config = config::load(&deploy("sampler.toml"), unset).unwrap();
     let verifier: verispace_verifier::Config =
         config::load(&deploy("verifier.toml"), unset).unwrap();
+    let coordinator: verispace_coordinator::Config =
+        config::load(&deploy("coordinator.toml"), unset).unwrap();
 
     assert_eq!(demo.policy, eval.policy);
     assert_eq!(sampler.policy.native.checkpoint, eval.policy);
     assert_eq!(NativeConfig::default().checkpoint, eval.policy);
+    let served_policy = policy::load_checkpoint(&root.join(&eval.policy), &Device::Cpu).unwrap();
+    assert_eq!(
+        coordinator.action_ranges,
+        Some(served_policy.action_tokenizer().stats().ranges()),
+        "deploy/coordinator.toml's action_ranges are not the served policy's"
+    );
     assert_eq!(demo.verifier, eval.models.join("verispace"));
     assert_eq!(verifier.checkpoint.as_ref(), Some(&demo.verifier));
     let served = training_options(&root.join(&demo.verifier));

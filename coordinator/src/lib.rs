@@ -103,7 +103,8 @@ pub struct Config {
     pub selection: Selection,
     /// The base policy's range of each action dimension (its q99 - q01; 1 for the gripper),
     /// which the `consensus` rule divides each dimension's difference by;
-    /// `deploy/coordinator.toml` gives the shipped policy's. Unused by the other rules.
+    /// `deploy/coordinator.toml` gives the shipped policy's. The other rules do not use them,
+    /// but given ones must still be finite and positive.
     pub action_ranges: Option<[f32; 7]>,
     /// Raw observations kept per robot for replicas and samplers that missed them.
     pub store_steps: usize,

@@ -30,7 +30,6 @@
 use rand::SeedableRng;
 use verispace_cli::bench::sim::EVAL_FIRST_SEED;
 use verispace_cli::eval::selector;
-use verispace_cli::train::normalised_rmse;
 use verispace_common::selection::Selection;
 use verispace_common::Action;
 use verispace_sim::{expert, EnvConfig, Episode, Task, Variant};
@@ -76,8 +75,7 @@ fn main() -> anyhow::Result<()> {
     );
     let stats = policy.action_tokenizer().stats().clone();
     let consensus = selector(Selection::Consensus, &stats);
-    let label_dims = verispace_cli::train::DEFAULT_LABEL_DIMS;
-    let distance = |a: &Action, b: &Action| normalised_rmse(a, b, &stats, &label_dims);
+    let distance = |a: &Action, b: &Action| consensus.distance(a, b);
     let translation = |a: &Action| a.0[..3].iter().map(|x| x * x).sum::<f32>();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let mut total = 0;

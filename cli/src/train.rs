@@ -587,17 +587,13 @@ impl Example {
 /// The RMSE between `a` and the expert's `expert` over the dimensions `dims`, each divided by
 /// its q01..q99 range (the gripper's range is 0..1), so that no dimension's units dominate.
 pub fn normalised_rmse(a: &Action, expert: &Action, stats: &ActionStats, dims: &[usize]) -> f32 {
-    let sum: f32 = dims
-        .iter()
-        .map(|&d| normalised_difference(a, expert, stats, d).powi(2))
-        .sum();
-    (sum / dims.len().max(1) as f32).sqrt()
+    a.scaled_rmse(expert, &stats.ranges(), dims)
 }
 
 /// `a - expert` in dimension `d`, divided by the dimension's q01..q99 range (the gripper's
 /// is 0..1).
 fn normalised_difference(a: &Action, expert: &Action, stats: &ActionStats, d: usize) -> f32 {
-    (a.0[d] - expert.0[d]) / stats.ranges()[d]
+    (a.0[d] - expert.0[d]) / stats.range(d)
 }
 
 /// Prefix of the training-only weights (the `--error-aux` head): saved with the checkpoint so

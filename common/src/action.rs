@@ -40,6 +40,17 @@ impl Action {
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f32::max)
     }
+
+    /// The RMSE between `self` and `other` over the dimensions `dims`, each difference divided
+    /// by that dimension's entry of `ranges`, so that no dimension's units dominate: the
+    /// distance the verifier's training labels and the `consensus` selection rule use.
+    pub fn scaled_rmse(&self, other: &Action, ranges: &[f32; ACTION_DIM], dims: &[usize]) -> f32 {
+        let sum: f32 = dims
+            .iter()
+            .map(|&d| ((self.0[d] - other.0[d]) / ranges[d]).powi(2))
+            .sum();
+        (sum / dims.len().max(1) as f32).sqrt()
+    }
 }
 
 impl From<[f32; ACTION_DIM]> for Action {

@@ -182,11 +182,7 @@ impl Selector {
     /// The RMSE between `a` and `b` over [`CONSENSUS_DIMS`], each dimension divided by its
     /// range.
     pub fn distance(&self, a: &Action, b: &Action) -> f32 {
-        let sum: f32 = CONSENSUS_DIMS
-            .iter()
-            .map(|&d| ((a.0[d] - b.0[d]) / self.ranges[d]).powi(2))
-            .sum();
-        (sum / CONSENSUS_DIMS.len() as f32).sqrt()
+        a.scaled_rmse(b, &self.ranges, &CONSENSUS_DIMS)
     }
 }
 

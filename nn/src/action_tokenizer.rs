@@ -29,13 +29,16 @@ impl ActionStats {
     /// gripper, whose opening already spans 0..1): what a difference between two actions is
     /// divided by to compare dimensions of different units.
     pub fn ranges(&self) -> [f32; ACTION_DIM] {
-        std::array::from_fn(|d| {
-            if self.mask[d] {
-                self.q99[d] - self.q01[d]
-            } else {
-                1.0
-            }
-        })
+        std::array::from_fn(|d| self.range(d))
+    }
+
+    /// Dimension `d`'s entry of [`ActionStats::ranges`].
+    pub fn range(&self, d: usize) -> f32 {
+        if self.mask[d] {
+            self.q99[d] - self.q01[d]
+        } else {
+            1.0
+        }
     }
 }
 

@@ -18,6 +18,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use tokio_util::sync::CancellationToken;
+use verispace_common::action::ACTION_DIM;
 use verispace_common::net::ZenohSettings;
 use verispace_common::selection::Selection;
 use verispace_coordinator::metrics::STEP_OUTCOMES;
@@ -63,8 +64,10 @@ pub struct DemoOptions {
     /// sampler answers with the policy's one action.
     #[arg(long, default_value_t = 0)]
     pub augment: usize,
-    /// How the coordinator picks from the scores in the VeriSpace run: `gripper-majority` (the
-    /// highest score among the candidates with the most common gripper command) or `argmax`.
+    /// How the coordinator picks from the scores in the VeriSpace run: `argmax`,
+    /// `gripper-majority` (the highest score among the candidates with the most common gripper
+    /// command) or `consensus` (the score and the samples' agreement weighed together, with the
+    /// base policy checkpoint's action ranges).
     #[arg(long, default_value = "argmax")]
     pub selection: Selection,
     /// Where the coordinator serves `/metrics`, `/health` and `/ready`.
@@ -143,12 +146,16 @@ fn coordinator_args(
     k: u32,
     temperature: f32,
     selection: Selection,
+    action_ranges: [f32; ACTION_DIM],
 ) -> Vec<String> {
     let mut args = router.overrides();
     set(&mut args, format!(r#"http_addr="{}""#, options.metrics));
     set(&mut args, format!("k={k}"));
     set(&mut args, format!("temperature={temperature}"));
     set(&mut args, format!(r#"selection="{selection}""#));
+    // The consensus rule measures the samples' distances in the served policy's ranges; the
+    // other rules ignore them.
+    set(&mut args, format!("action_ranges={action_ranges:?}"));
     // The tiny models on a CPU: generous, so a slow step is measured rather than replaced by
     // the fallback.
     set(&mut args, "step_deadline_ms=5000".into());
@@ -207,6 +214,9 @@ pub async fn demo(
         );
     }
     anyhow::ensure!(options.replicas >= 1, "--replicas must be at least 1");
+    let action_ranges = verispace_nn::policy::read_checkpoint_config(&options.policy)?
+        .action_stats
+        .ranges();
     println!("starting the fabric");
     let router = Router::start().await;
     println!("  zenoh router on {}", router.endpoint);
@@ -253,7 +263,7 @@ pub async fn demo(
         let coordinator = start(
             &name,
             "verispace-coordinator",
-            coordinator_args(&router, options, k, temperature, selection),
+            coordinator_args(&router, options, k, temperature, selection, action_ranges),
             options.metrics,
         )
         .await?;

@@ -1,7 +1,8 @@
 //! `verispace demo` end to end with untrained checkpoints: every process starts, the simulated
 //! robot runs both the base and the VeriSpace episodes through the fabric, the sampler's
-//! augmentation is on, the coordinator's `/metrics` is where the demo says, and nothing is
-//! left running afterwards.
+//! augmentation is on, the coordinator chooses by the consensus rule (which needs the policy's
+//! action ranges, read from its checkpoint), the coordinator's `/metrics` is where the demo
+//! says, and nothing is left running afterwards.
 
 use std::time::Duration;
 
@@ -26,7 +27,7 @@ async fn the_demo_runs_base_and_verispace_through_the_fabric_and_stops_everythin
         replicas: 2,
         k: 4,
         augment: 3,
-        selection: Selection::GripperMajority,
+        selection: Selection::Consensus,
         metrics,
     };
     let report = tokio::time::timeout(
@@ -65,9 +66,7 @@ async fn the_demo_runs_base_and_verispace_through_the_fabric_and_stops_everythin
     let table = report.table();
     assert!(
         table.contains("| carrot |")
-            && table.contains(
-                "VeriSpace (k = 4, 2 replicas, augmented from 3 samples, gripper-majority)"
-            )
+            && table.contains("VeriSpace (k = 4, 2 replicas, augmented from 3 samples, consensus)")
             && table.contains("| steps verified / skipped / degraded / fallback |"),
         "{table}"
     );

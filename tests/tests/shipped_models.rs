@@ -218,6 +218,10 @@ fn every_entry_point_defaults_to_the_same_shipped_stack() {
         Some(served_policy.action_tokenizer().stats().ranges()),
         "deploy/coordinator.toml's action_ranges are not the served policy's"
     );
+    assert_eq!(
+        coordinator.selection, demo.selection,
+        "the demo and deploy/coordinator.toml choose by different rules"
+    );
     assert_eq!(demo.verifier, eval.models.join("verispace"));
     assert_eq!(verifier.checkpoint.as_ref(), Some(&demo.verifier));
     let served = training_options(&root.join(&demo.verifier));

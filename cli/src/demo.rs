@@ -7,7 +7,8 @@
 //! with the coordinator asking for one greedy candidate (`k = 1`, temperature 0: the base
 //! policy alone, through the same fabric), then with `k` candidates at temperature 1 ranked by
 //! the verifier. By default the VeriSpace run uses the configuration that measured best in
-//! `verispace eval` with the served verifier: raw policy samples ranked by the argmax.
+//! `verispace eval` with the served verifier: raw policy samples chosen by the `consensus`
+//! rule (the score and the samples' agreement together), as `deploy/coordinator.toml` does.
 //! It prints each task's success for both, the robot-side step latency and how the
 //! coordinator answered the steps, and stops every process with SIGTERM when it finishes or
 //! on Ctrl-C.
@@ -68,7 +69,7 @@ pub struct DemoOptions {
     /// `gripper-majority` (the highest score among the candidates with the most common gripper
     /// command) or `consensus` (the score and the samples' agreement weighed together, with the
     /// base policy checkpoint's action ranges).
-    #[arg(long, default_value = "argmax")]
+    #[arg(long, default_value = "consensus")]
     pub selection: Selection,
     /// Where the coordinator serves `/metrics`, `/health` and `/ready`.
     #[arg(long, default_value = "127.0.0.1:9100")]

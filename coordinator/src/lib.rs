@@ -1,11 +1,12 @@
 //! The coordinator process: runs every robot's control steps.
 //!
 //! Per observation: ask a sampler for `k` candidates, split them across the live verifier
-//! replicas ([`dispatch`]), take the argmax of the scores, and publish the action and the
-//! decision record to the robot. It serves any number of robots at once, one step at a time
-//! per robot; an observation that a newer one replaces before its step starts is dropped,
-//! counted and reported, never queued. It also keeps the last few raw observations of each
-//! robot under `keys::stored_observation`, for replicas and samplers that missed a publication.
+//! replicas ([`dispatch`]), choose from the scores by the configured selection rule, and
+//! publish the action and the decision record to the robot. It serves any number of robots
+//! at once, one step at a time per robot; an observation that a newer one replaces before its
+//! step starts is dropped, counted and reported, never queued. It also keeps the last few raw
+//! observations of each robot under `keys::stored_observation`, for replicas and samplers
+//! that missed a publication.
 
 pub mod dispatch;
 pub mod membership;
@@ -99,7 +100,9 @@ pub struct Config {
     /// highest score among the candidates that give the gripper command most candidates give)
     /// or `consensus` (the score standardised over the step's candidates, less each
     /// candidate's standardised summed distance to the others, so that the samples' agreement
-    /// counts as much as the verifier; needs `action_ranges`).
+    /// counts as much as the verifier; needs `action_ranges`). The default is the paper's;
+    /// `deploy/coordinator.toml` and the demo use `consensus`, which measured best with the
+    /// served verifiers.
     pub selection: Selection,
     /// The base policy's range of each action dimension (its q99 - q01; 1 for the gripper),
     /// which the `consensus` rule divides each dimension's difference by;

@@ -155,8 +155,10 @@ fn coordinator_args(
     set(&mut args, format!("temperature={temperature}"));
     set(&mut args, format!(r#"selection="{selection}""#));
     // The consensus rule measures the samples' distances in the served policy's ranges; the
-    // other rules ignore them.
-    set(&mut args, format!("action_ranges={action_ranges:?}"));
+    // other rules have no use for them.
+    if selection == Selection::Consensus {
+        set(&mut args, format!("action_ranges={action_ranges:?}"));
+    }
     // The tiny models on a CPU: generous, so a slow step is measured rather than replaced by
     // the fallback.
     set(&mut args, "step_deadline_ms=5000".into());
